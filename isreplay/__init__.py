@@ -1,0 +1,1 @@
+"""isreplay: importance-sampling policy evaluation and improvement (Shelton 2001)."""

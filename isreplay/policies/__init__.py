@@ -1,0 +1,71 @@
+"""Policy classes and the spec registry.
+
+Every class implements the contract of :mod:`isreplay.policies.base`. Specs are JSON
+objects with a ``"class"`` key naming one of :data:`POLICY_CLASSES`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from isreplay.errors import PolicyError
+from isreplay.policies.base import DEFAULT_FLOOR, Constraints, Controller, Policy
+from isreplay.policies.tabular import TabularPolicy
+
+POLICY_CLASSES: dict[str, type[Policy]] = {
+    TabularPolicy.kind: TabularPolicy,
+}
+
+
+def register_policy_class(cls: type[Policy]) -> type[Policy]:
+    """Add a policy class to the spec registry (usable as a decorator)."""
+    POLICY_CLASSES[cls.kind] = cls
+    return cls
+
+
+def policy_from_spec(spec: Any, **context: Any) -> Policy:
+    """Build a policy from its JSON spec; :class:`PolicyError` names any problem."""
+    if not isinstance(spec, dict):
+        raise PolicyError(f"a policy spec must be a JSON object, got {type(spec).__name__}")
+    kind = spec.get("class")
+    if kind not in POLICY_CLASSES:
+        known = ", ".join(sorted(POLICY_CLASSES))
+        raise PolicyError(f"unknown policy class {kind!r} (known: {known})")
+    return POLICY_CLASSES[kind].from_spec(spec, **context)
+
+
+def load_policy(path: str | Path, **context: Any) -> Policy:
+    """Read a policy spec from a JSON file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise PolicyError(f"{path}: cannot read policy file ({e.strerror})") from None
+    try:
+        spec = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise PolicyError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+    try:
+        return policy_from_spec(spec, **context)
+    except PolicyError as e:
+        raise PolicyError(f"{path}: {e}") from None
+
+
+def save_policy(policy: Policy, path: str | Path) -> None:
+    Path(path).write_text(json.dumps(policy.to_spec(), indent=2) + "\n")
+
+
+__all__ = [
+    "DEFAULT_FLOOR",
+    "Constraints",
+    "Controller",
+    "Policy",
+    "POLICY_CLASSES",
+    "TabularPolicy",
+    "load_policy",
+    "policy_from_spec",
+    "register_policy_class",
+    "save_policy",
+]

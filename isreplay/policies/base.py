@@ -1,0 +1,224 @@
+"""The policy contract shared by every policy class (thesis §2.1, §3.1, §3.2, §4.2.1).
+
+Every policy is an immutable object holding a flat parameter vector θ. It offers:
+
+* ``log_likelihood(batch)``: log A(h, π) for each trial of a :class:`TrialBatch`,
+  the agent's factor of the history probability (thesis §2.4.1; the world's factor
+  W(h) cancels in every importance ratio);
+* ``log_likelihood_grad(batch)``: the same with ∂ log A / ∂θ, shape ``(n, d)``;
+* ``constraints()``: the set θ lives in during search (:class:`Constraints`);
+* ``initial_state(rng)`` and ``act(state, observation, rng)``: acting, carrying any
+  internal state (memory, mixture component) from step to step;
+* ``to_spec()`` / ``from_spec()``: a JSON-able dict, ``{"class": ..., ...}``;
+* ``controller()``: for policies over discrete observations, the equivalent
+  finite-state controller ``(action_probs [X, M, A], memory_probs [X, M, M],
+  initial_memory [M])`` used by exact evaluation (a reactive policy is a controller
+  with one memory state).
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Any, ClassVar, Sequence
+
+import numpy as np
+
+from isreplay.data import TrialBatch
+from isreplay.errors import PolicyError
+
+DEFAULT_FLOOR = 1e-3
+
+
+@dataclass(frozen=True)
+class Controller:
+    """A finite-state controller in array form (thesis §3.1.2).
+
+    ``action_probs[x, m, a]`` = π_a(x, m, a), ``memory_probs[x, m, m']`` = π_m(x, m, m'),
+    ``initial_memory[m]`` = p(m_0 = m). Timing: at step t the agent sees x_t, picks
+    a_t ~ π_a(x_t, m_t, ·) and m_{t+1} ~ π_m(x_t, m_t, ·).
+    """
+
+    action_probs: np.ndarray
+    memory_probs: np.ndarray
+    initial_memory: np.ndarray
+
+    @property
+    def n_memory(self) -> int:
+        return self.initial_memory.shape[0]
+
+
+@dataclass(frozen=True, eq=False)
+class Constraints:
+    """The feasible set of a parameter vector, for search.
+
+    ``blocks`` are ``(start, stop)`` ranges of θ that must each be a probability
+    distribution with every entry ≥ ``floor``; every coordinate also lies in
+    ``[low, high]`` (for simplex coordinates, ``[floor, 1]``; ±inf where free).
+    """
+
+    blocks: tuple[tuple[int, int], ...]
+    floor: float
+    low: np.ndarray
+    high: np.ndarray
+
+    @property
+    def dim(self) -> int:
+        return len(self.low)
+
+    @classmethod
+    def simplex(cls, n_blocks: int, block_size: int, floor: float = DEFAULT_FLOOR) -> "Constraints":
+        if floor * block_size > 1:
+            raise PolicyError(f"floor {floor} is infeasible for distributions over {block_size} values")
+        blocks = tuple((i * block_size, (i + 1) * block_size) for i in range(n_blocks))
+        d = n_blocks * block_size
+        return cls(blocks, floor, np.full(d, floor), np.ones(d))
+
+    @classmethod
+    def box(cls, low: np.ndarray, high: np.ndarray) -> "Constraints":
+        return cls((), 0.0, np.asarray(low, dtype=float), np.asarray(high, dtype=float))
+
+    @classmethod
+    def concat(cls, parts: Sequence["Constraints"]) -> "Constraints":
+        blocks, offset = [], 0
+        floors = {p.floor for p in parts if p.blocks}
+        for p in parts:
+            blocks.extend((s + offset, e + offset) for s, e in p.blocks)
+            offset += p.dim
+        floor = min(floors) if floors else 0.0
+        low = np.concatenate([p.low for p in parts]) if parts else np.zeros(0)
+        high = np.concatenate([p.high for p in parts]) if parts else np.zeros(0)
+        return cls(tuple(blocks), floor, low, high)
+
+    def contains(self, theta: np.ndarray, tol: float = 1e-9) -> bool:
+        theta = np.asarray(theta, dtype=float)
+        if theta.shape != (self.dim,):
+            return False
+        if np.any(theta < self.low - tol) or np.any(theta > self.high + tol):
+            return False
+        return all(abs(theta[s:e].sum() - 1.0) <= 1e-6 for s, e in self.blocks)
+
+    def project(self, theta: np.ndarray) -> np.ndarray:
+        """Euclidean projection onto the feasible set (each block: simplex with floor)."""
+        out = np.clip(np.asarray(theta, dtype=float), self.low, self.high)
+        for s, e in self.blocks:
+            out[s:e] = project_floored_simplex(np.asarray(theta[s:e], dtype=float), self.floor)
+        return out
+
+
+def project_floored_simplex(v: np.ndarray, floor: float) -> np.ndarray:
+    """Project ``v`` onto {p : Σ p = 1, p ≥ floor} (sort-based simplex projection)."""
+    k = len(v)
+    mass = 1.0 - floor * k
+    u = v - floor
+    # project u onto the simplex of total mass `mass`
+    srt = np.sort(u)[::-1]
+    css = np.cumsum(srt) - mass
+    ind = np.arange(1, k + 1)
+    rho = np.nonzero(srt - css / ind > 0)[0][-1]
+    tau = css[rho] / (rho + 1)
+    return np.maximum(u - tau, 0.0) + floor
+
+
+class Policy(abc.ABC):
+    """Abstract base of every policy class. Subclasses are immutable."""
+
+    kind: ClassVar[str]
+    #: True when the policy's probabilities depend only on the current observation.
+    reactive: ClassVar[bool] = True
+
+    # ------------------------------------------------------------- parameters
+    @property
+    @abc.abstractmethod
+    def params(self) -> np.ndarray:
+        """The flat parameter vector θ (a copy)."""
+
+    @abc.abstractmethod
+    def with_params(self, theta: np.ndarray) -> "Policy":
+        """A policy of the same class and shape with parameters ``theta``."""
+
+    @abc.abstractmethod
+    def constraints(self, floor: float = DEFAULT_FLOOR) -> Constraints:
+        """The feasible set of θ used by search."""
+
+    @property
+    def n_params(self) -> int:
+        return len(self.params)
+
+    # ------------------------------------------------------------- likelihood
+    @abc.abstractmethod
+    def log_likelihood(self, batch: TrialBatch) -> np.ndarray:
+        """log A(h, π) for each trial, shape ``(n,)``; ``-inf`` where impossible."""
+
+    @abc.abstractmethod
+    def log_likelihood_grad(self, batch: TrialBatch) -> tuple[np.ndarray, np.ndarray]:
+        """``(log A [n], ∂ log A / ∂θ [n, d])``."""
+
+    @classmethod
+    def log_likelihood_many(cls, policies: Sequence["Policy"], batch: TrialBatch) -> np.ndarray:
+        """``[n, P]`` log-likelihoods of the batch under each of ``policies`` (all of this class).
+
+        Subclasses override this where many policies can be scored at once
+        (tables: one matrix product).
+        """
+        return np.stack([p.log_likelihood(batch) for p in policies], axis=1)
+
+    # ------------------------------------------------------------- acting
+    def initial_state(self, rng: np.random.Generator) -> Any:
+        """Internal state at the start of a trial (``None`` for reactive policies)."""
+        return None
+
+    @abc.abstractmethod
+    def act(self, state: Any, observation: Any, rng: np.random.Generator) -> tuple[int, Any]:
+        """Sample an action; return ``(action, next_state)``."""
+
+    # ------------------------------------------------------------- spaces
+    @abc.abstractmethod
+    def check_spaces(self, n_observations: int | None, n_actions: int) -> None:
+        """Raise :class:`PolicyError` unless the policy fits these spaces."""
+
+    def controller(self) -> Controller:
+        """The equivalent finite-state controller over discrete observations."""
+        raise PolicyError(f"policy class {self.kind!r} has no finite-state controller form")
+
+    def action_support(self) -> np.ndarray | None:
+        """Boolean ``[X, A]``: can action a be taken after observation x (under some memory)?
+
+        ``None`` when every action always has positive probability.
+        """
+        c = self.controller()
+        return (c.action_probs > 0).any(axis=1)
+
+    # ------------------------------------------------------------- specs
+    @abc.abstractmethod
+    def to_spec(self) -> dict:
+        """A JSON-able dict with at least ``{"class": self.kind}``."""
+
+    @classmethod
+    @abc.abstractmethod
+    def from_spec(cls, spec: dict, **context: Any) -> "Policy":
+        """Build from a spec; raise :class:`PolicyError` naming the problem."""
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.to_spec()})"
+
+
+def check_distribution_array(name: str, arr: Any, shape_desc: str, ndim: int, tol: float = 1e-6) -> np.ndarray:
+    """Validate an array whose last axis holds probability distributions."""
+    try:
+        a = np.asarray(arr, dtype=float)
+    except (TypeError, ValueError):
+        raise PolicyError(f"{name} must be a numeric array {shape_desc}") from None
+    if a.ndim != ndim or 0 in a.shape:
+        raise PolicyError(f"{name} must be a non-empty array {shape_desc}, got shape {list(a.shape)}")
+    if not np.all(np.isfinite(a)):
+        raise PolicyError(f"{name} contains a non-finite value")
+    if np.any(a < 0):
+        idx = tuple(int(i) for i in np.argwhere(a < 0)[0])
+        raise PolicyError(f"{name}{list(idx)} is negative ({a[idx]:g})")
+    sums = a.sum(axis=-1)
+    bad = np.argwhere(np.abs(sums - 1) > tol)
+    if len(bad):
+        idx = tuple(int(i) for i in bad[0])
+        raise PolicyError(f"{name}{list(idx)} sums to {sums[idx]:.6g}, not 1")
+    return a / sums[..., None]
