@@ -1,0 +1,167 @@
+"""High-level operations on paths, shared by the CLI and Python users.
+
+Each function takes paths and plain values, returns plain data (dicts or result
+objects) and raises :class:`isreplay.errors.IsReplayError` subclasses on bad input.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from isreplay.errors import PolicyError, StoreError
+from isreplay.estimators import Estimate, MixtureEstimator
+from isreplay.policies import Policy, load_policy
+from isreplay.simulate import run_trials
+from isreplay.store import SpaceInfo, Store, StoreInfo
+
+#: trials written per atomic file by :func:`simulate_to_store`.
+TRIALS_PER_FILE = 1_000
+
+
+def _policy_arg(policy: Policy | str | Path, default_features: str | None = None) -> Policy:
+    if isinstance(policy, Policy):
+        return policy
+    return load_policy(policy, default_features=default_features)
+
+
+def store_info_for_env(env, env_id: str | None, env_kwargs: dict | None, external_memory: int | None) -> StoreInfo:
+    """The ``store.json`` description of trials gathered in ``env``."""
+    from isreplay.worlds import reward_sources
+
+    return StoreInfo(
+        sources=tuple(reward_sources(env)),
+        observation_space=SpaceInfo.from_gym(env.observation_space),
+        action_space=SpaceInfo.from_gym(env.action_space),
+        world_id=env_id,
+        world_kwargs=dict(env_kwargs or {}),
+        external_memory=external_memory,
+        default_features=getattr(env.unwrapped, "default_features", None),
+    )
+
+
+def _check_fits(policy: Policy, env) -> None:
+    info = store_info_for_env(env, None, None, None)
+    obs = info.observation_space
+    policy.check_spaces(obs.n if obs.discrete else None, info.action_space.n)
+
+
+def simulate_to_store(
+    env_id: str,
+    policy: Policy | str | Path,
+    n_trials: int,
+    store: str | Path,
+    seed: int | None = None,
+    env_kwargs: dict | None = None,
+    external_memory: int | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> dict:
+    """Run ``policy`` for ``n_trials`` in a world and append the trials to ``store``.
+
+    The store is created when missing; otherwise its world and spaces must match.
+    Trials are appended in atomic files of :data:`TRIALS_PER_FILE`.
+    """
+    from isreplay.worlds import make_env
+
+    env = make_env(env_id, env_kwargs, external_memory=external_memory)
+    pol = _policy_arg(policy, getattr(env.unwrapped, "default_features", None))
+    _check_fits(pol, env)
+    s = Store.create(store, store_info_for_env(env, env_id, env_kwargs, external_memory))
+    returns = []
+    pid = None
+    done = 0
+    for start in range(0, n_trials, TRIALS_PER_FILE):
+        count = min(TRIALS_PER_FILE, n_trials - start)
+        trials = run_trials(
+            env, pol, count, seed=None if seed is None else seed + start,
+            progress=None if progress is None else (lambda k, base=done: progress(base + k)),
+        )
+        s.append(trials, pol)
+        pid = s.add_policy(pol)
+        returns.extend(t.returns for t in trials)
+        done += count
+    mean = np.mean(returns, axis=0)
+    return {
+        "store": str(store),
+        "policy_id": pid,
+        "n_appended": done,
+        "mean_return": {name: float(mean[k]) for k, name in enumerate(s.info.sources)},
+    }
+
+
+def estimate_from_store(
+    store: str | Path, target: Policy | str | Path, normalized: bool = True
+) -> Estimate:
+    """Estimate a target's return from every trial in ``store`` (thesis eqs. 2.1/2.2)."""
+    s = Store.open(store)
+    pol = _policy_arg(target, s.info.default_features)
+    obs = s.info.observation_space
+    try:
+        pol.check_spaces(obs.n if obs.discrete else None, s.info.action_space.n)
+    except PolicyError as e:
+        raise PolicyError(f"target does not fit the store: {e}") from None
+    data = s.load()
+    if data.n_trials == 0:
+        raise StoreError(f"{store}: the store holds no trials")
+    fresh = data._log_density is None
+    result = MixtureEstimator(normalized=normalized).estimate(pol, data)
+    if fresh:
+        s.save_cache(data)
+    return result
+
+
+def store_summary(store: str | Path) -> dict:
+    """Counts, sources and a summary of returns of a store (validated on read)."""
+    s = Store.open(store)
+    policies = s.load_policies()
+    data = s.load(policies)
+    returns = data.batch.returns
+    lengths = data.batch.lengths
+    per_policy = np.bincount(data.policy_index, minlength=len(data.policies)) if data.n_trials else np.zeros(0, int)
+
+    def stats(col: np.ndarray) -> dict:
+        if len(col) == 0:
+            return {"mean": float("nan"), "std": float("nan"), "min": float("nan"), "max": float("nan")}
+        return {"mean": float(col.mean()), "std": float(col.std()), "min": float(col.min()), "max": float(col.max())}
+
+    info = s.info.to_json()
+    return {
+        "store": str(store),
+        "schema_version": info["schema_version"],
+        "world": info["world"],
+        "sources": list(s.info.sources),
+        "observation_space": info["observation_space"],
+        "action_space": info["action_space"],
+        "n_trials": data.n_trials,
+        "n_policies": len(policies),
+        "n_policies_without_spec": sum(p is None for p in policies.values()),
+        "n_trial_files": len(s.trial_files()),
+        "steps": {
+            "min": int(lengths.min()) if len(lengths) else 0,
+            "max": int(lengths.max()) if len(lengths) else 0,
+            "total": int(lengths.sum()),
+        },
+        "returns": {name: stats(returns[:, k]) for k, name in enumerate(s.info.sources)},
+        "trials_per_policy": {pid: int(c) for pid, c in zip(data.policy_ids or [], per_policy)},
+    }
+
+
+def exact_for_env(
+    env_id: str, policy: Policy | str | Path, env_kwargs: dict | None = None, external_memory: int | None = None
+) -> dict:
+    """Exact expected return per source of a policy on a finite world."""
+    from isreplay.exact import exact_returns
+    from isreplay.worlds import finite_model, make_env, reward_sources
+
+    env = make_env(env_id, env_kwargs, external_memory=external_memory)
+    pol = _policy_arg(policy, getattr(env.unwrapped, "default_features", None))
+    _check_fits(pol, env)
+    values = exact_returns(finite_model(env), pol)
+    return {
+        "env": env_id,
+        "env_kwargs": dict(env_kwargs or {}),
+        "external_memory": external_memory,
+        "sources": {name: {"value": float(values[k])} for k, name in enumerate(reward_sources(env))},
+    }

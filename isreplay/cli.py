@@ -1,0 +1,236 @@
+"""The ``isreplay`` command line: a thin adapter over the library.
+
+Each command parses its options, calls one library function and prints the result
+(``--json`` for machines). Library errors become one line on stderr and exit status
+1; usage errors exit with 2; nothing prints a traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import numpy as np
+import typer
+
+from isreplay.errors import IsReplayError
+
+app = typer.Typer(
+    name="isreplay",
+    help="Importance-sampling policy evaluation and improvement from logged trial histories (Shelton 2001).",
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    rich_markup_mode=None,
+)
+
+JsonFlag = Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout.")]
+EnvKwargs = Annotated[
+    Optional[str], typer.Option("--env-kwargs", help='Keyword arguments for the environment, as a JSON object, e.g. \'{"horizon": 5}\'.')
+]
+ExternalMemoryOpt = Annotated[
+    Optional[int],
+    typer.Option("--external-memory", min=1, help="Wrap the world with K external memory states (thesis §3.1.4)."),
+]
+
+
+class EstimatorName(str, Enum):
+    normalized = "normalized"
+    unnormalized = "unnormalized"
+
+
+# --------------------------------------------------------------------------- helpers
+def _print_json(obj: Any) -> None:
+    typer.echo(json.dumps(obj, indent=2, default=_json_default, allow_nan=True))
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"cannot serialise {type(o).__name__}")
+
+
+def _parse_env_kwargs(text: str | None) -> dict:
+    if not text:
+        return {}
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise typer.BadParameter(f"not valid JSON ({e.msg})", param_hint="--env-kwargs") from None
+    if not isinstance(value, dict):
+        raise typer.BadParameter("must be a JSON object", param_hint="--env-kwargs")
+    return value
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.6g}" if np.isfinite(x) else str(x)
+
+
+# --------------------------------------------------------------------------- commands
+@app.command()
+def envs(as_json: JsonFlag = False) -> None:
+    """List the built-in worlds (Gymnasium ids)."""
+    from isreplay.worlds import WORLDS
+
+    if as_json:
+        _print_json({"worlds": [{"id": k, "description": v} for k, v in WORLDS.items()]})
+        return
+    width = max(map(len, WORLDS))
+    for k, v in WORLDS.items():
+        typer.echo(f"{k:<{width}}  {v}")
+
+
+@app.command()
+def simulate(
+    env: Annotated[str, typer.Argument(help="A registered Gymnasium id (e.g. isreplay/LeftRight-v0) or module:callable.")],
+    policy: Annotated[Path, typer.Option("--policy", help="Behaviour policy spec (JSON file).")],
+    trials: Annotated[int, typer.Option("--trials", min=1, help="Number of trials to run.")],
+    store: Annotated[Path, typer.Option("--store", help="Store directory (created if needed).")],
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Seed for the world and the policy.")] = None,
+    env_kwargs: EnvKwargs = None,
+    external_memory: ExternalMemoryOpt = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """Run a policy in a world and append its trials to a store."""
+    from isreplay.api import simulate_to_store
+
+    kwargs = _parse_env_kwargs(env_kwargs)
+    with typer.progressbar(length=trials, label="trials", file=sys.stderr, hidden=as_json or not sys.stderr.isatty()) as bar:
+        result = simulate_to_store(
+            env, policy, trials, store, seed=seed, env_kwargs=kwargs, external_memory=external_memory,
+            progress=lambda k: bar.update(k - bar.pos),
+        )
+    if as_json:
+        _print_json(result)
+        return
+    typer.echo(f"appended {result['n_appended']} trials of policy {result['policy_id']} to {store}")
+    for s, v in result["mean_return"].items():
+        typer.echo(f"  mean return {s}: {_fmt(v)}")
+
+
+@app.command()
+def info(
+    store: Annotated[Path, typer.Argument(help="Store directory.")],
+    as_json: JsonFlag = False,
+) -> None:
+    """Summarise a store: trials, policies, sources and returns."""
+    from isreplay.api import store_summary
+
+    summary = store_summary(store)
+    if as_json:
+        _print_json(summary)
+        return
+    w = summary["world"]
+    typer.echo(f"store      {store}  (schema version {summary['schema_version']})")
+    typer.echo(f"world      {w['id'] if w else 'unknown'}" + (f"  kwargs {w['kwargs']}" if w and w["kwargs"] else ""))
+    typer.echo(f"trials     {summary['n_trials']}  (steps per trial {summary['steps']['min']}-{summary['steps']['max']})")
+    typer.echo(f"policies   {summary['n_policies']}  ({summary['n_policies_without_spec']} known only by logged propensities)")
+    typer.echo(f"sources    {', '.join(summary['sources'])}")
+    for s, r in summary["returns"].items():
+        typer.echo(f"  return {s}: mean {_fmt(r['mean'])}  std {_fmt(r['std'])}  min {_fmt(r['min'])}  max {_fmt(r['max'])}")
+
+
+@app.command()
+def validate(
+    store: Annotated[Path, typer.Argument(help="Store directory.")],
+    as_json: JsonFlag = False,
+) -> None:
+    """Check every file of a store; exit 0 only if all is valid."""
+    from isreplay.store import Store
+
+    s = Store.open(store)
+    problems = s.validate()
+    if as_json:
+        _print_json({"store": str(store), "valid": not problems, "problems": problems,
+                     "n_trial_files": len(s.trial_files()), "n_policy_files": len(s.policy_files())})
+    elif problems:
+        for p in problems:
+            typer.echo(p, err=True)
+    else:
+        typer.echo(f"{store}: valid ({len(s.trial_files())} trial files, {len(s.policy_files())} policy files)")
+    if problems:
+        raise typer.Exit(code=1)
+
+
+@app.command()
+def estimate(
+    store: Annotated[Path, typer.Argument(help="Store directory.")],
+    target: Annotated[Path, typer.Option("--target", help="Target policy spec (JSON file).")],
+    estimator: Annotated[
+        EstimatorName, typer.Option("--estimator", help="normalized (thesis eq. 2.2) or unnormalized (eq. 2.1).")
+    ] = EstimatorName.normalized,
+    as_json: JsonFlag = False,
+) -> None:
+    """Estimate a target policy's return on every reward source from a store."""
+    from isreplay.api import estimate_from_store
+
+    est = estimate_from_store(store, target, normalized=estimator is EstimatorName.normalized)
+    d = est.to_dict()
+    if as_json:
+        _print_json(d)
+        return
+    typer.echo(f"{d['estimator']} importance-sampling estimate from {d['n_trials']} trials")
+    for name, s in d["sources"].items():
+        typer.echo(
+            f"  {name}: {_fmt(s['value'])} ± {_fmt(s['stderr'])}   ESS {_fmt(s['ess'])}   Σw̃² {_fmt(s['sum_sq_weights'])}"
+        )
+    for note in d["notes"]:
+        typer.echo(f"note: {note}", err=True)
+
+
+@app.command()
+def exact(
+    env: Annotated[str, typer.Argument(help="A finite world id, e.g. isreplay/LeftRight-v0.")],
+    policy: Annotated[Path, typer.Option("--policy", help="Policy spec (JSON file).")],
+    env_kwargs: EnvKwargs = None,
+    external_memory: ExternalMemoryOpt = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """Exact expected return of a policy on a finite world (Markov-chain propagation)."""
+    from isreplay.api import exact_for_env
+
+    result = exact_for_env(env, policy, env_kwargs=_parse_env_kwargs(env_kwargs), external_memory=external_memory)
+    if as_json:
+        _print_json(result)
+        return
+    for name, s in result["sources"].items():
+        typer.echo(f"{name}: {s['value']:.6f}")
+
+
+# --------------------------------------------------------------------------- entry point
+def main(argv: list[str] | None = None) -> None:
+    """Console-script entry point: one-line errors, exit 1 for bad data, 2 for bad usage."""
+    command = typer.main.get_command(app)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv:
+        argv = ["--help"]
+    try:
+        rv = command.main(args=argv, prog_name="isreplay", standalone_mode=False)
+    except typer.Abort:
+        typer.echo("isreplay: aborted", err=True)
+        sys.exit(130)
+    except KeyboardInterrupt:
+        typer.echo("isreplay: interrupted", err=True)
+        sys.exit(130)
+    except IsReplayError as e:
+        typer.echo(f"isreplay: error: {_one_line(str(e))}", err=True)
+        sys.exit(1)
+    except typer.TyperException as e:  # usage errors (exit 2) and other command-line errors
+        ctx = getattr(e, "ctx", None)
+        hint = f" (see 'isreplay {ctx.info_name} --help')" if ctx is not None and ctx.parent is not None else ""
+        typer.echo(f"isreplay: error: {_one_line(e.format_message())}{hint}", err=True)
+        sys.exit(e.exit_code)
+    sys.exit(rv if isinstance(rv, int) else 0)
+
+
+def _one_line(msg: str) -> str:
+    return " ".join(msg.split())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,410 @@
+"""Mixture ("balance heuristic") importance-sampling estimators (thesis §2.4).
+
+For a target π and trials hⁱ gathered under behaviour policies πⁱ (one per trial,
+repeats allowed), with w(hⁱ) = A(hⁱ, π) / p̄(hⁱ) and
+p̄(h) = (1/n) Σ_j A(h, πʲ) the mixture density of the agent's factor:
+
+* unnormalised, thesis eq. 2.1:  Σᵢ Rⁱ p(hⁱ|π) / Σⱼ p(hⁱ|πʲ)  =  (1/n) Σᵢ wⁱ Rⁱ
+* normalised,   thesis eq. 2.2:  Σᵢ wⁱ Rⁱ / Σᵢ wⁱ
+
+The world's factor W(h) cancels in every ratio (§2.4.1), so only log A is needed.
+All weight math is in log space. The mixture log-densities log p̄(hⁱ) do not depend
+on the target: :func:`mixture_log_density` computes them once and
+:class:`ReplayData` caches them for every target.
+
+Sums over trials are kept as :class:`WeightSums`, a chunk's largest log-weight and
+the sums scaled by it, which combine associatively across chunks (streaming, or a
+cluster's partial results) without changing the math.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Sequence
+
+import numpy as np
+from scipy.special import logsumexp
+
+from isreplay.data import TrialBatch
+from isreplay.errors import EstimationError
+from isreplay.policies.base import Policy
+
+#: trials per chunk when summing weights; bounds the memory of one pass.
+DEFAULT_CHUNK_TRIALS = 65_536
+#: behaviour policies per block when building mixture densities.
+DEFAULT_CHUNK_POLICIES = 1_024
+
+
+# --------------------------------------------------------------------------- math
+def mixture_log_density(
+    log_lik: np.ndarray, multiplicity: np.ndarray | None = None, n: int | None = None
+) -> np.ndarray:
+    """log p̄(hⁱ) = logsumexp_j [log A(hⁱ, πʲ) + log c_j] − log n  (thesis §2.4.2, §2.5).
+
+    Args:
+      log_lik: ``[n_trials, P]`` log A of each trial under each distinct behaviour policy.
+      multiplicity: ``[P]`` how many trials each distinct policy produced (default 1).
+      n: total number of trials in the mixture (default Σ c_j).
+    """
+    c = np.ones(log_lik.shape[1]) if multiplicity is None else np.asarray(multiplicity, float)
+    n = c.sum() if n is None else n
+    with np.errstate(divide="ignore"):
+        return logsumexp(log_lik + np.log(c)[None, :], axis=1) - np.log(n)
+
+
+@dataclass(frozen=True)
+class WeightSums:
+    """Sufficient sums of importance weights over a set of trials, scaled by exp(−m).
+
+    With lw the log-weights, m = max lw, e = exp(lw − m), R the ``[n, K]`` returns:
+    s0 = Σ e, s1 = Σ e R, s2 = Σ e², s2r = Σ e² R, s2rr = Σ e² R², n = trial count.
+    :meth:`combine` merges two chunks exactly (rescaling to the larger m).
+    """
+
+    m: float
+    s0: float
+    s1: np.ndarray
+    s2: float
+    s2r: np.ndarray
+    s2rr: np.ndarray
+    n: int
+
+    @classmethod
+    def empty(cls, n_sources: int) -> "WeightSums":
+        z = np.zeros(n_sources)
+        return cls(-np.inf, 0.0, z, 0.0, z, z, 0)
+
+    @classmethod
+    def from_log_weights(cls, log_w: np.ndarray, returns: np.ndarray) -> "WeightSums":
+        n_sources = returns.shape[1]
+        if len(log_w) == 0:
+            return cls.empty(n_sources)
+        m = float(np.max(log_w))
+        if m == -np.inf:
+            z = np.zeros(n_sources)
+            return cls(-np.inf, 0.0, z, 0.0, z, z, len(log_w))
+        e = np.exp(log_w - m)
+        e2 = e * e
+        return cls(m, float(e.sum()), e @ returns, float(e2.sum()), e2 @ returns, e2 @ (returns**2), len(log_w))
+
+    def combine(self, other: "WeightSums") -> "WeightSums":
+        if other.m == -np.inf:
+            return WeightSums(self.m, self.s0, self.s1, self.s2, self.s2r, self.s2rr, self.n + other.n)
+        if self.m == -np.inf:
+            return WeightSums(other.m, other.s0, other.s1, other.s2, other.s2r, other.s2rr, self.n + other.n)
+        m = max(self.m, other.m)
+        a, b = np.exp(self.m - m), np.exp(other.m - m)
+        a2, b2 = a * a, b * b
+        return WeightSums(
+            m,
+            a * self.s0 + b * other.s0,
+            a * self.s1 + b * other.s1,
+            a2 * self.s2 + b2 * other.s2,
+            a2 * self.s2r + b2 * other.s2r,
+            a2 * self.s2rr + b2 * other.s2rr,
+            self.n + other.n,
+        )
+
+    # ----------------------------------------------------------------- results
+    @property
+    def degenerate(self) -> bool:
+        """True when every weight is zero (the target cannot produce any trial)."""
+        return self.m == -np.inf or self.s0 == 0.0
+
+    def normalized(self) -> np.ndarray:
+        """Thesis eq. 2.2: Σ w R / Σ w."""
+        return self.s1 / self.s0
+
+    def unnormalized(self) -> np.ndarray:
+        """Thesis eq. 2.1: (1/n) Σ w R, with w = A(h, π)/p̄(h)."""
+        if self.m == -np.inf:
+            return np.zeros_like(self.s1)
+        return np.exp(self.m) * self.s1 / self.n
+
+    def sum_sq_normalized(self) -> float:
+        """Σ (w̃ⁱ)² of the normalised weights w̃ = w / Σ w (thesis §3.3 variance proxy)."""
+        return self.s2 / self.s0**2
+
+    def ess(self) -> float:
+        """Effective sample size (Σ w)² / Σ w² (the same for both estimators)."""
+        return self.s0**2 / self.s2
+
+    def sum_sq_unnormalized(self) -> float:
+        """Σ (wⁱ / n)²: the squared weights eq. 2.1 applies to the returns."""
+        return float(np.exp(2 * self.m) * self.s2 / self.n**2) if self.m > -np.inf else 0.0
+
+    def stderr_normalized(self) -> np.ndarray:
+        """Delta-method standard error √(Σ w̃² (R − R̂)²) of eq. 2.2."""
+        mu = self.normalized()
+        var = (self.s2rr - 2 * mu * self.s2r + mu**2 * self.s2) / self.s0**2
+        return np.sqrt(np.maximum(var, 0.0))
+
+    def stderr_unnormalized(self) -> np.ndarray:
+        """Sample standard error of the mean of the terms wⁱ Rⁱ (eq. 2.1)."""
+        if self.n < 2 or self.m == -np.inf:
+            return np.zeros_like(self.s1)
+        mean = self.unnormalized()
+        sq = np.exp(2 * self.m) * self.s2rr / self.n
+        var = (sq - mean**2) * self.n / (self.n - 1)
+        return np.sqrt(np.maximum(var, 0.0) / self.n)
+
+
+# --------------------------------------------------------------------------- data
+@dataclass(eq=False)
+class ReplayData:
+    """Logged trials with what is known of their behaviour policies.
+
+    Attributes:
+      batch: the trials.
+      policies: the distinct behaviour policies; ``None`` where a policy is known only
+        through logged per-step log-probabilities.
+      policy_index: ``[n]`` index into ``policies`` of each trial's behaviour policy.
+      logged_logp: ``[n]`` Σ_t of the logged behaviour log-probabilities of each trial
+        (``nan`` where not logged), or ``None``.
+      policy_ids: optional names of the policies (e.g. the store's ``policy_id``).
+      trial_ids: optional names of the trials.
+    """
+
+    batch: TrialBatch
+    policies: Sequence[Policy | None]
+    policy_index: np.ndarray
+    logged_logp: np.ndarray | None = None
+    policy_ids: Sequence[str] | None = None
+    trial_ids: Sequence[str] | None = None
+    chunk_policies: int = DEFAULT_CHUNK_POLICIES
+    _log_density: np.ndarray | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        self.policy_index = np.asarray(self.policy_index, dtype=np.int64)
+        if self.policy_index.shape != (self.batch.n_trials,):
+            raise EstimationError(
+                f"policy_index has shape {self.policy_index.shape}, expected ({self.batch.n_trials},)"
+            )
+        if len(self.policy_index) and (self.policy_index.min() < 0 or self.policy_index.max() >= len(self.policies)):
+            raise EstimationError("policy_index refers to a policy that is not given")
+        for j in self.propensity_policy_indices:
+            bad = (self.policy_index == j) & ~self._has_logged
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise EstimationError(
+                    f"trial {i} has a behaviour policy with no spec and no logged log-probabilities"
+                )
+
+    @property
+    def n_trials(self) -> int:
+        return self.batch.n_trials
+
+    @property
+    def _has_logged(self) -> np.ndarray:
+        if self.logged_logp is None:
+            return np.zeros(self.n_trials, dtype=bool)
+        return ~np.isnan(self.logged_logp)
+
+    @property
+    def propensity_policy_indices(self) -> list[int]:
+        return [j for j, p in enumerate(self.policies) if p is None]
+
+    @cached_property
+    def propensity_trials(self) -> np.ndarray:
+        """Boolean ``[n]``: trials weighted by their own logged propensities only."""
+        spec_known = np.array([p is not None for p in self.policies], dtype=bool)
+        return ~spec_known[self.policy_index] if len(self.policies) else np.zeros(0, bool)
+
+    @property
+    def log_density(self) -> np.ndarray:
+        """``[n]`` log of each trial's importance-sampling denominator (cached).
+
+        For trials whose behaviour policy has a spec: the balance-heuristic mixture
+        log p̄(hⁱ) over all such trials' policies (eq. 2.1's denominator / n). For
+        trials known only through logged propensities: their own logged
+        log-probability (a per-trial weight). The combination stays unbiased: each
+        group's terms have expectation R(π) per trial.
+        """
+        if self._log_density is None:
+            self._log_density = compute_log_density(self)
+        return self._log_density
+
+
+def _group_by_class(policies: Sequence[Policy], index: np.ndarray):
+    groups: dict[type, list[int]] = {}
+    for j in index:
+        groups.setdefault(type(policies[j]), []).append(int(j))
+    return groups
+
+
+def behaviour_log_likelihoods(batch: TrialBatch, policies: Sequence[Policy]) -> np.ndarray:
+    """``[n, P]`` log A(hⁱ, πʲ) for every trial and every policy (no chunking)."""
+    out = np.empty((batch.n_trials, len(policies)))
+    for cls, js in _group_by_class(policies, np.arange(len(policies))).items():
+        out[:, js] = cls.log_likelihood_many([policies[j] for j in js], batch)
+    return out
+
+
+def compute_log_density(data: ReplayData) -> np.ndarray:
+    """The target-independent denominators of :attr:`ReplayData.log_density`."""
+    n = data.n_trials
+    out = np.full(n, -np.inf)
+    prop = data.propensity_trials
+    spec_trials = np.flatnonzero(~prop)
+    if len(spec_trials):
+        used, counts = np.unique(data.policy_index[spec_trials], return_counts=True)
+        sub = data.batch if len(spec_trials) == n else data.batch.subset(spec_trials)
+        acc = np.full(len(spec_trials), -np.inf)
+        # blocks of behaviour policies, grouped by class: [n, block] at a time
+        for start in range(0, len(used), data.chunk_policies):
+            js = used[start : start + data.chunk_policies]
+            cs = counts[start : start + data.chunk_policies]
+            ll = behaviour_log_likelihoods(sub, [data.policies[j] for j in js])
+            with np.errstate(divide="ignore"):
+                block = logsumexp(ll + np.log(cs)[None, :], axis=1)
+            acc = np.logaddexp(acc, block)
+        out[spec_trials] = acc - np.log(len(spec_trials))
+    if prop.any():
+        out[prop] = data.logged_logp[prop]
+    bad = ~np.isfinite(out)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise EstimationError(
+            f"trial {i} has probability zero under every behaviour policy "
+            "(its logged actions contradict its behaviour policy)"
+        )
+    return out
+
+
+# --------------------------------------------------------------------------- results
+@dataclass(frozen=True)
+class SourceEstimate:
+    value: float
+    stderr: float
+    ess: float
+    sum_sq_weights: float
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """The estimate of a target's return for every reward source from one set of weights."""
+
+    estimator: str
+    n_trials: int
+    sources: dict[str, SourceEstimate]
+    n_propensity_trials: int = 0
+    support_violations: tuple[str, ...] = ()
+    degenerate: bool = False
+
+    def value(self, source: str | None = None) -> float:
+        if source is None:
+            if len(self.sources) != 1:
+                raise EstimationError("name a source: this store has several")
+            source = next(iter(self.sources))
+        return self.sources[source].value
+
+    def to_dict(self) -> dict:
+        notes = []
+        if self.n_propensity_trials:
+            notes.append(
+                f"{self.n_propensity_trials} trial(s) have no behaviour spec and use per-trial "
+                "weights from their logged log-probabilities"
+            )
+        if self.support_violations:
+            notes.append("support violation: the target takes actions no behaviour policy could take; the estimate is biased")
+        if self.degenerate:
+            notes.append("every importance weight is zero: the target cannot have produced any logged trial")
+        return {
+            "n_trials": self.n_trials,
+            "estimator": self.estimator,
+            "sources": {k: vars(v).copy() for k, v in self.sources.items()},
+            "weights": {
+                "mixture_trials": self.n_trials - self.n_propensity_trials,
+                "per_trial_propensity_trials": self.n_propensity_trials,
+            },
+            "support_violations": list(self.support_violations),
+            "notes": notes,
+        }
+
+
+def support_violations(target: Policy, behaviours: Sequence[Policy | None]) -> tuple[str, ...]:
+    """Observation-action pairs the target can take but no behaviour policy can.
+
+    Where the behaviour mixture gives a history probability zero and the target does
+    not, no logged trial can represent it and both estimators are biased. Checked from
+    the policies' action supports (``None`` = every action possible).
+    """
+    try:
+        tgt = target.action_support()
+    except Exception:  # policy classes without a discrete form: full support assumed
+        return ()
+    if tgt is None:
+        return ()
+    covered = np.zeros_like(tgt, dtype=bool)
+    for b in behaviours:
+        if b is None:
+            return ()  # an unknown behaviour policy may cover anything
+        try:
+            s = b.action_support()
+        except Exception:
+            return ()
+        if s is None:
+            return ()
+        if s.shape != tgt.shape:
+            return ()
+        covered |= s
+    bad = np.argwhere(tgt & ~covered)
+    return tuple(f"observation {x}, action {a}" for x, a in bad)
+
+
+@dataclass(frozen=True)
+class MixtureEstimator:
+    """The balance-heuristic importance-sampling estimator, eq. 2.2 or eq. 2.1.
+
+    Holds only its settings; data is passed to :meth:`estimate` (zr-obp style).
+    """
+
+    normalized: bool = True
+    chunk_trials: int = DEFAULT_CHUNK_TRIALS
+
+    @property
+    def name(self) -> str:
+        return "normalized" if self.normalized else "unnormalized"
+
+    def log_weights(self, target: Policy, data: ReplayData) -> np.ndarray:
+        """log wⁱ = log A(hⁱ, π) − log p̄(hⁱ) for every trial."""
+        return target.log_likelihood(data.batch) - data.log_density
+
+    def weight_sums(self, target: Policy, data: ReplayData) -> WeightSums:
+        """Weight sums over all trials, computed chunk by chunk and combined."""
+        total = WeightSums.empty(len(data.batch.sources))
+        log_q = data.log_density
+        returns = data.batch.returns
+        for start, chunk in data.batch.chunks(self.chunk_trials):
+            stop = start + chunk.n_trials
+            lw = target.log_likelihood(chunk) - log_q[start:stop]
+            total = total.combine(WeightSums.from_log_weights(lw, returns[start:stop]))
+        return total
+
+    def estimate(self, target: Policy, data: ReplayData) -> Estimate:
+        if data.n_trials == 0:
+            raise EstimationError("no trials to estimate from")
+        sums = self.weight_sums(target, data)
+        violations = support_violations(target, data.policies)
+        sources = {}
+        if sums.degenerate:
+            nan = float("nan")
+            for k in data.batch.sources:
+                sources[k] = SourceEstimate(0.0 if not self.normalized else nan, nan, 0.0, nan)
+        else:
+            if self.normalized:
+                vals, errs, ssq = sums.normalized(), sums.stderr_normalized(), sums.sum_sq_normalized()
+            else:
+                vals, errs, ssq = sums.unnormalized(), sums.stderr_unnormalized(), sums.sum_sq_unnormalized()
+            ess = sums.ess()
+            for k, name in enumerate(data.batch.sources):
+                sources[name] = SourceEstimate(float(vals[k]), float(errs[k]), float(ess), float(ssq))
+        return Estimate(
+            self.name,
+            data.n_trials,
+            sources,
+            n_propensity_trials=int(data.propensity_trials.sum()),
+            support_violations=violations,
+            degenerate=sums.degenerate,
+        )
