@@ -133,6 +133,16 @@ class TrialBatch:
         return m
 
     @cached_property
+    def _counts_dense(self) -> np.ndarray:
+        return self.counts.toarray()
+
+    def counts_matrix(self, dense_max_columns: int = 64):
+        """:attr:`counts`, as a dense array when it has few columns (faster products)."""
+        if self.n_observations * self.n_actions <= dense_max_columns:
+            return self._counts_dense
+        return self.counts
+
+    @cached_property
     def padded(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(obs [n, T, ...], actions [n, T], mask [n, T])`` padded to the longest trial.
 

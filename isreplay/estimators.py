@@ -24,7 +24,6 @@ from functools import cached_property
 from typing import Sequence
 
 import numpy as np
-from scipy.special import logsumexp
 
 from isreplay.data import TrialBatch
 from isreplay.errors import EstimationError
@@ -32,8 +31,9 @@ from isreplay.policies.base import Policy
 
 #: trials per chunk when summing weights; bounds the memory of one pass.
 DEFAULT_CHUNK_TRIALS = 65_536
-#: behaviour policies per block when building mixture densities.
-DEFAULT_CHUNK_POLICIES = 1_024
+#: largest block of (trial, behaviour policy) log-likelihoods held at once; blocks of a
+#: few million doubles stay in cache-friendly sizes and bound memory.
+DEFAULT_BLOCK_ELEMENTS = 2_000_000
 
 
 # --------------------------------------------------------------------------- math
@@ -50,7 +50,22 @@ def mixture_log_density(
     c = np.ones(log_lik.shape[1]) if multiplicity is None else np.asarray(multiplicity, float)
     n = c.sum() if n is None else n
     with np.errstate(divide="ignore"):
-        return logsumexp(log_lik + np.log(c)[None, :], axis=1) - np.log(n)
+        return logsumexp_rows(log_lik + np.log(c)[None, :]) - np.log(n)
+
+
+def logsumexp_rows(a: np.ndarray) -> np.ndarray:
+    """log Σ_j exp(a[i, j]) per row, overwriting ``a`` (a fast, stable logsumexp).
+
+    Rows that are all ``-inf`` give ``-inf``.
+    """
+    if a.shape[1] == 0:
+        return np.full(a.shape[0], -np.inf)
+    m = a.max(axis=1)
+    safe = np.where(np.isfinite(m), m, 0.0)
+    a -= safe[:, None]
+    np.exp(a, out=a)
+    with np.errstate(divide="ignore"):
+        return np.log(a.sum(axis=1)) + safe
 
 
 @dataclass(frozen=True)
@@ -172,7 +187,7 @@ class ReplayData:
     logged_logp: np.ndarray | None = None
     policy_ids: Sequence[str] | None = None
     trial_ids: Sequence[str] | None = None
-    chunk_policies: int = DEFAULT_CHUNK_POLICIES
+    chunk_policies: int | None = None
     _log_density: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
@@ -235,8 +250,12 @@ def _group_by_class(policies: Sequence[Policy], index: np.ndarray):
 
 def behaviour_log_likelihoods(batch: TrialBatch, policies: Sequence[Policy]) -> np.ndarray:
     """``[n, P]`` log A(hⁱ, πʲ) for every trial and every policy (no chunking)."""
+    groups = _group_by_class(policies, np.arange(len(policies)))
+    if len(groups) == 1:
+        (cls,) = groups
+        return np.asarray(cls.log_likelihood_many(list(policies), batch), dtype=float)
     out = np.empty((batch.n_trials, len(policies)))
-    for cls, js in _group_by_class(policies, np.arange(len(policies))).items():
+    for cls, js in groups.items():
         out[:, js] = cls.log_likelihood_many([policies[j] for j in js], batch)
     return out
 
@@ -251,14 +270,15 @@ def compute_log_density(data: ReplayData) -> np.ndarray:
         used, counts = np.unique(data.policy_index[spec_trials], return_counts=True)
         sub = data.batch if len(spec_trials) == n else data.batch.subset(spec_trials)
         acc = np.full(len(spec_trials), -np.inf)
-        # blocks of behaviour policies, grouped by class: [n, block] at a time
-        for start in range(0, len(used), data.chunk_policies):
-            js = used[start : start + data.chunk_policies]
-            cs = counts[start : start + data.chunk_policies]
+        log_c = np.log(counts.astype(float))
+        step = data.chunk_policies or max(16, DEFAULT_BLOCK_ELEMENTS // max(1, len(spec_trials)))
+        # blocks of behaviour policies: an [n, block] matrix of log A at a time, folded
+        # into a running logsumexp
+        for start in range(0, len(used), step):
+            js = used[start : start + step]
             ll = behaviour_log_likelihoods(sub, [data.policies[j] for j in js])
-            with np.errstate(divide="ignore"):
-                block = logsumexp(ll + np.log(cs)[None, :], axis=1)
-            acc = np.logaddexp(acc, block)
+            ll += log_c[start : start + step][None, :]
+            acc = np.logaddexp(acc, logsumexp_rows(ll))
         out[spec_trials] = acc - np.log(len(spec_trials))
     if prop.any():
         out[prop] = data.logged_logp[prop]

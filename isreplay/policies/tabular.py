@@ -22,13 +22,14 @@ def _safe_log(p: np.ndarray) -> np.ndarray:
         return np.log(p)
 
 
-def counts_log_likelihood(counts, log_probs: np.ndarray) -> np.ndarray:
+def counts_log_likelihood(batch: TrialBatch, log_probs: np.ndarray) -> np.ndarray:
     """Σ_{x,a} N_h(x, a) log π(x, a) for each trial and each policy column.
 
-    ``counts`` is the sparse ``(n, X*A)`` matrix of :attr:`TrialBatch.counts`,
-    ``log_probs`` is ``(X*A,)`` or ``(X*A, P)``. Entries with π = 0 give ``-inf`` for
-    the trials that visit them (never ``0 · -inf = nan``).
+    Uses the batch's ``(n, X*A)`` counts (:meth:`TrialBatch.counts_matrix`);
+    ``log_probs`` is ``(X*A,)`` or ``(X*A, P)``. Entries with π = 0 give ``-inf``
+    for the trials that visit them (never ``0 · -inf = nan``).
     """
+    counts = batch.counts_matrix()
     finite = np.where(np.isfinite(log_probs), log_probs, 0.0)
     out = np.asarray(counts @ finite)
     impossible = ~np.isfinite(log_probs)
@@ -56,6 +57,8 @@ class TabularPolicy(Policy):
     def __init__(self, probs: Any):
         self._probs = check_distribution_array("probs", probs, "[observation][action]", ndim=2)
         self._probs.setflags(write=False)
+        self._log_probs = _safe_log(self._probs)
+        self._log_probs.setflags(write=False)
 
     # ------------------------------------------------------------------ basics
     @property
@@ -94,11 +97,11 @@ class TabularPolicy(Policy):
     # ------------------------------------------------------------------ likelihood
     @property
     def log_probs(self) -> np.ndarray:
-        return _safe_log(self._probs)
+        return self._log_probs
 
     def log_likelihood(self, batch: TrialBatch) -> np.ndarray:
         self._check_batch(batch)
-        return counts_log_likelihood(batch.counts, self.log_probs.ravel())
+        return counts_log_likelihood(batch, self.log_probs.ravel())
 
     def log_likelihood_grad(self, batch: TrialBatch) -> tuple[np.ndarray, np.ndarray]:
         """∂ log A / ∂π(x, a) = N_h(x, a) / π(x, a)."""
@@ -113,7 +116,7 @@ class TabularPolicy(Policy):
         for p in policies:
             p._check_batch(batch)
         table = np.stack([p.log_probs.ravel() for p in policies], axis=1)
-        return counts_log_likelihood(batch.counts, table)
+        return counts_log_likelihood(batch, table)
 
     def _check_batch(self, batch: TrialBatch) -> None:
         if batch.n_observations != self.n_observations or batch.n_actions != self.n_actions:
