@@ -165,3 +165,151 @@ def exact_for_env(
         "external_memory": external_memory,
         "sources": {name: {"value": float(values[k])} for k, name in enumerate(reward_sources(env))},
     }
+
+
+# --------------------------------------------------------------------------- policy classes
+POLICY_CLASS_NAMES = ("tabular", "fsc", "boltzmann")
+
+
+def policy_template(
+    policy_class: str,
+    info: StoreInfo,
+    memory_states: int | None = None,
+    features: str | None = None,
+) -> tuple[Policy, Callable[[np.random.Generator], Policy]]:
+    """A uniform policy of a class fitting the store's spaces, and a sampler of random ones."""
+    from isreplay.policies import BoltzmannPolicy, FSCPolicy, TabularPolicy, get_feature_map
+
+    obs, n_act = info.observation_space, info.action_space.n
+    if policy_class in ("tabular", "fsc") and not obs.discrete:
+        raise PolicyError(f"a {policy_class} policy needs a discrete observation space; use --policy-class boltzmann")
+    if policy_class == "tabular":
+        if memory_states not in (None, 1):
+            raise PolicyError("--memory-states applies to fsc policies (a table has none)")
+        return TabularPolicy.uniform(obs.n, n_act), lambda rng: TabularPolicy.random(obs.n, n_act, rng)
+    if policy_class == "fsc":
+        k = memory_states or 2
+        if k < 1:
+            raise PolicyError("--memory-states must be at least 1")
+        return FSCPolicy.uniform(obs.n, n_act, k), lambda rng: FSCPolicy.random(obs.n, n_act, k, rng)
+    if policy_class == "boltzmann":
+        name = features or info.default_features or (f"onehot:{obs.n}:{n_act}" if obs.discrete else None)
+        if name is None:
+            raise PolicyError("this world has no default feature map; name one with --features")
+        fmap = get_feature_map(name)
+        BoltzmannPolicy.zeros(fmap).check_spaces(obs.n if obs.discrete else None, n_act)
+        return BoltzmannPolicy.zeros(fmap), lambda rng: BoltzmannPolicy.random(fmap, rng)
+    raise PolicyError(f"unknown policy class {policy_class!r} (choose from {', '.join(POLICY_CLASS_NAMES)})")
+
+
+def optimize_store(
+    store: str | Path,
+    policy_class: str,
+    *,
+    memory_states: int | None = None,
+    features: str | None = None,
+    maximize: str | None = None,
+    theta: float | None = None,
+    normalized: bool = True,
+    floor: float | None = None,
+    out: str | Path | None = None,
+):
+    """Greedy search (thesis §2.6, §3.3) on the estimate from every trial in ``store``."""
+    from isreplay.policies import DEFAULT_FLOOR, save_policy
+    from isreplay.search import optimize_policy
+
+    s = Store.open(store)
+    data = s.load()
+    if data.n_trials == 0:
+        raise StoreError(f"{store}: the store holds no trials")
+    template, _ = policy_template(policy_class, s.info, memory_states, features)
+    source = _source_index(s.info, maximize)
+    result = optimize_policy(data, template, source=source, normalized=normalized, theta_max=theta,
+                             floor=DEFAULT_FLOOR if floor is None else floor)
+    if data._log_density is not None:
+        s.save_cache(data)
+    if out is not None:
+        save_policy(result.policy, out)
+    return result
+
+
+def _source_index(info: StoreInfo, name: str | None) -> int:
+    if name is None:
+        if len(info.sources) > 1:
+            raise StoreError(f"the store has several sources ({', '.join(info.sources)}): choose one with --maximize")
+        return 0
+    if name not in info.sources:
+        raise StoreError(f"unknown source {name!r} (sources: {', '.join(info.sources)})")
+    return info.sources.index(name)
+
+
+def learn_in_env(
+    env_id: str,
+    store: str | Path,
+    policy_class: str,
+    n_trials: int,
+    *,
+    memory_states: int | None = None,
+    features: str | None = None,
+    maximize: str | None = None,
+    theta: float | None = None,
+    normalized: bool = True,
+    seed: int | None = None,
+    explore: str = "greedy",
+    init: Policy | str | Path | None = None,
+    learner: str = "is",
+    until_stable: int | None = None,
+    env_kwargs: dict | None = None,
+    external_memory: int | None = None,
+    out: str | Path | None = None,
+    progress=None,
+):
+    """The live loop: optimise on the store, run one trial, append, repeat (``isreplay learn``)."""
+    from isreplay.learn import learn, reinforce
+    from isreplay.policies import save_policy
+    from isreplay.worlds import make_env
+
+    env = make_env(env_id, env_kwargs, external_memory=external_memory)
+    s = Store.create(store, store_info_for_env(env, env_id, env_kwargs, external_memory))
+    template, sampler = policy_template(policy_class, s.info, memory_states, features)
+    init_policy = None
+    if init is not None:
+        init_policy = _policy_arg(init, s.info.default_features)
+        _check_fits(init_policy, env)
+        if type(init_policy) is not type(template) or init_policy.n_params != template.n_params:
+            raise PolicyError("--init must be a policy of the searched class and shape")
+    elif explore == "random" or policy_class == "fsc":
+        init_policy = sampler(np.random.default_rng(seed))
+    source = _source_index(s.info, maximize)
+    if learner == "reinforce":
+        result = reinforce(env, s, init_policy or template, n_trials, source=source, seed=seed, progress=progress)
+    elif learner == "is":
+        result = learn(env, s, template, n_trials, source=source, normalized=normalized, theta_max=theta, seed=seed,
+                       explore=explore, init=init_policy, random_policy=sampler, until_stable=until_stable,
+                       progress=progress)
+    else:
+        raise PolicyError(f"unknown learner {learner!r} (is or reinforce)")
+    if out is not None and result.best is not None:
+        save_policy(result.best, out)
+    return result, s.info.sources
+
+
+def evaluate_in_env(
+    env_id: str, policy: Policy | str | Path, n_trials: int, *, seed: int | None = None,
+    env_kwargs: dict | None = None, external_memory: int | None = None, progress=None,
+) -> dict:
+    """Monte Carlo evaluation: the mean return per source over ``n_trials`` separate trials."""
+    from isreplay.worlds import make_env, reward_sources
+
+    env = make_env(env_id, env_kwargs, external_memory=external_memory)
+    pol = _policy_arg(policy, getattr(env.unwrapped, "default_features", None))
+    _check_fits(pol, env)
+    trials = run_trials(env, pol, n_trials, seed=seed, progress=progress)
+    r = np.stack([t.returns for t in trials])
+    se = r.std(axis=0, ddof=1) / np.sqrt(n_trials) if n_trials > 1 else np.full(r.shape[1], np.nan)
+    return {
+        "env": env_id,
+        "n_trials": n_trials,
+        "sources": {name: {"value": float(r[:, k].mean()), "stderr": float(se[k]), "std": float(r[:, k].std(ddof=1)) if n_trials > 1 else float("nan")}
+                    for k, name in enumerate(reward_sources(env))},
+    }

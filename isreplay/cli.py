@@ -202,6 +202,139 @@ def exact(
         typer.echo(f"{name}: {s['value']:.6f}")
 
 
+class PolicyClassName(str, Enum):
+    tabular = "tabular"
+    fsc = "fsc"
+    boltzmann = "boltzmann"
+
+
+class Explore(str, Enum):
+    greedy = "greedy"
+    random = "random"
+
+
+class Learner(str, Enum):
+    is_ = "is"
+    reinforce = "reinforce"
+
+
+PolicyClassOpt = Annotated[PolicyClassName, typer.Option("--policy-class", help="Policy class to search.")]
+MemoryOpt = Annotated[Optional[int], typer.Option("--memory-states", min=1, help="Memory states of an fsc policy (default 2).")]
+FeaturesOpt = Annotated[Optional[str], typer.Option("--features", help="Boltzmann feature map (default: the world's).")]
+MaximizeOpt = Annotated[Optional[str], typer.Option("--maximize", help="Reward source to maximise (needed when there are several).")]
+ThetaOpt = Annotated[Optional[float], typer.Option("--theta", min=0.0, help="Controlled search: only policies with Σw̃² ≤ θ (thesis §3.3).")]
+EstimatorOpt = Annotated[EstimatorName, typer.Option("--estimator", help="normalized (eq. 2.2) or unnormalized (eq. 2.1).")]
+
+
+def _print_search(d: dict, source: str | None) -> None:
+    typer.echo(f"estimated optimum after {d['n_iterations']} iterations ({'converged' if d['converged'] else 'NOT converged: ' + d['message']}), start: {d['start']}")
+    for name, s in d["sources"].items():
+        mark = " *" if source in (None, name) else ""
+        typer.echo(f"  {name}: {_fmt(s['value'])} ± {_fmt(s['stderr'])}   ESS {_fmt(s['ess'])}   Σw̃² {_fmt(s['sum_sq_weights'])}{mark}")
+
+
+@app.command()
+def optimize(
+    store: Annotated[Path, typer.Argument(help="Store directory.")],
+    policy_class: PolicyClassOpt,
+    out: Annotated[Path, typer.Option("--out", help="Where to write the best policy (JSON).")],
+    memory_states: MemoryOpt = None,
+    features: FeaturesOpt = None,
+    maximize: MaximizeOpt = None,
+    theta: ThetaOpt = None,
+    estimator: EstimatorOpt = EstimatorName.normalized,
+    as_json: JsonFlag = False,
+) -> None:
+    """Find the policy of a class that maximises the estimate (greedy search, thesis §2.6)."""
+    from isreplay.api import optimize_store
+
+    result = optimize_store(store, policy_class.value, memory_states=memory_states, features=features, maximize=maximize,
+                            theta=theta, normalized=estimator is EstimatorName.normalized, out=out)
+    d = result.to_dict()
+    d["out"] = str(out)
+    if as_json:
+        _print_json(d)
+        return
+    _print_search(d, maximize)
+    typer.echo(f"wrote {out}")
+
+
+@app.command()
+def learn(
+    env: Annotated[str, typer.Argument(help="A registered Gymnasium id or module:callable.")],
+    store: Annotated[Path, typer.Option("--store", help="Store directory (created if needed; an existing one is continued).")],
+    policy_class: PolicyClassOpt,
+    trials: Annotated[int, typer.Option("--trials", min=1, help="Total trials the store should hold when learning ends.")],
+    memory_states: MemoryOpt = None,
+    features: FeaturesOpt = None,
+    maximize: MaximizeOpt = None,
+    theta: ThetaOpt = None,
+    estimator: EstimatorOpt = EstimatorName.normalized,
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Seed; trial k uses a seed derived from (S, k), so reruns continue reproducibly.")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="Write the final chosen policy here (JSON).")] = None,
+    explore: Annotated[Explore, typer.Option("--explore", help="greedy: maximise the estimate; random: sample policies (thesis fig 2.4).")] = Explore.greedy,
+    init: Annotated[Optional[Path], typer.Option("--init", help="First policy (default: uniform, or random for fsc).")] = None,
+    learner: Annotated[Learner, typer.Option("--learner", help="is: importance sampling; reinforce: Williams' REINFORCE baseline.")] = Learner.is_,
+    until_stable: Annotated[bool, typer.Option("--until-stable", help="Stop early by the rule of thesis §5.2.3 (20 stable trials).")] = False,
+    env_kwargs: EnvKwargs = None,
+    external_memory: ExternalMemoryOpt = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """The live loop: optimise on the store, run one trial, append it, repeat."""
+    from isreplay.api import learn_in_env
+
+    show = not as_json and sys.stderr.isatty()
+
+    def progress(it) -> None:
+        if show or not as_json:
+            est = "" if it.estimate is None else f"  estimate {_fmt(it.estimate)}"
+            typer.echo(f"trial {it.trial_number:5d}/{trials}  return {', '.join(_fmt(v) for v in it.returns)}{est}", err=True)
+
+    try:
+        result, sources = learn_in_env(
+            env, store, policy_class.value, trials, memory_states=memory_states, features=features, maximize=maximize,
+            theta=theta, normalized=estimator is EstimatorName.normalized, seed=seed, explore=explore.value,
+            init=init, learner=learner.value, until_stable=20 if until_stable else None,
+            env_kwargs=_parse_env_kwargs(env_kwargs), external_memory=external_memory, out=out, progress=progress,
+        )
+    except KeyboardInterrupt:
+        typer.echo(f"isreplay: interrupted; every finished trial is in {store}; run the same command to continue", err=True)
+        raise typer.Exit(code=130)
+    d = result.to_dict(sources)
+    if as_json:
+        _print_json(d)
+        return
+    typer.echo(f"{store}: {d['n_trials']} trials ({d['n_new_trials']} new)" + ("; stopped: stable" if d["stopped_stable"] else ""))
+    if d["best_estimate"] is not None:
+        typer.echo(f"  estimate of the final policy: {_fmt(d['best_estimate'])}")
+    if out is not None:
+        typer.echo(f"wrote {out}")
+
+
+@app.command()
+def evaluate(
+    env: Annotated[str, typer.Argument(help="A registered Gymnasium id or module:callable.")],
+    policy: Annotated[Path, typer.Option("--policy", help="Policy spec (JSON file).")],
+    trials: Annotated[int, typer.Option("--trials", min=2, help="Number of separate trials (the thesis used 10,000).")] = 10_000,
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Seed for the world and the policy.")] = None,
+    env_kwargs: EnvKwargs = None,
+    external_memory: ExternalMemoryOpt = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """Monte Carlo evaluation of a policy: mean return per source with its standard error."""
+    from isreplay.api import evaluate_in_env
+
+    with typer.progressbar(length=trials, label="trials", file=sys.stderr, hidden=as_json or not sys.stderr.isatty()) as bar:
+        result = evaluate_in_env(env, policy, trials, seed=seed, env_kwargs=_parse_env_kwargs(env_kwargs),
+                                 external_memory=external_memory, progress=lambda k: bar.update(k - bar.pos))
+    if as_json:
+        _print_json(result)
+        return
+    typer.echo(f"{trials} trials")
+    for name, s in result["sources"].items():
+        typer.echo(f"  {name}: {_fmt(s['value'])} ± {_fmt(s['stderr'])}")
+
+
 # --------------------------------------------------------------------------- entry point
 def main(argv: list[str] | None = None) -> None:
     """Console-script entry point: one-line errors, exit 1 for bad data, 2 for bad usage."""

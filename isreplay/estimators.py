@@ -428,3 +428,73 @@ class MixtureEstimator:
             support_violations=violations,
             degenerate=sums.degenerate,
         )
+
+
+# --------------------------------------------------------------------------- gradients
+@dataclass(frozen=True)
+class ValueAndGrad:
+    """An estimate and its gradient with respect to the target's parameters θ.
+
+    ``values`` [K] and ``grads`` [K, d] per source; ``sum_sq`` is Σ w̃² (the §3.3
+    variance proxy) with gradient ``sum_sq_grad`` [d]; ``ess`` = 1 / Σ w̃².
+    """
+
+    values: np.ndarray
+    grads: np.ndarray
+    sum_sq: float
+    sum_sq_grad: np.ndarray
+    ess: float
+
+
+def estimate_value_and_grad(
+    target: Policy, data: ReplayData, normalized: bool = True, chunk_trials: int = DEFAULT_CHUNK_TRIALS
+) -> ValueAndGrad:
+    """Eq. 2.2 (or 2.1) and its gradient, accumulated over chunks of trials in log space.
+
+    With lᵢ = log A(hⁱ, π), gᵢ = ∂lᵢ/∂θ, w̃ᵢ = wᵢ / Σw:
+      normalised   ∂R̂/∂θ = Σᵢ w̃ᵢ (Rᵢ − R̂) gᵢ
+      unnormalised ∂R̂/∂θ = (1/n) Σᵢ wᵢ Rᵢ gᵢ
+      ∂(Σ w̃²)/∂θ = 2 Σᵢ w̃ᵢ² gᵢ − 2 (Σ w̃²) Σᵢ w̃ᵢ gᵢ
+    Each chunk's sums are scaled by the running largest log-weight and rescaled when
+    a later chunk holds a larger one.
+    """
+    log_q = data.log_density
+    returns = data.batch.returns
+    k, d = returns.shape[1], target.n_params
+    m = -np.inf
+    s0 = s2 = 0.0
+    s1 = np.zeros(k)
+    g0, g2 = np.zeros(d), np.zeros(d)
+    g1 = np.zeros((k, d))
+    for start, chunk in data.batch.chunks(chunk_trials):
+        stop = start + chunk.n_trials
+        ll, grad = target.log_likelihood_grad(chunk)
+        lw = ll - log_q[start:stop]
+        cm = float(np.max(lw)) if len(lw) else -np.inf
+        if cm == -np.inf:
+            continue
+        if cm > m:
+            a = np.exp(m - cm) if m > -np.inf else 0.0
+            s0, s1, s2, g0, g1, g2 = a * s0, a * s1, a * a * s2, a * g0, a * g1, a * a * g2
+            m = cm
+        e = np.exp(lw - m)
+        live = e > 0
+        e, r, grad = e[live], returns[start:stop][live], grad[live]
+        s0 += e.sum()
+        s1 += e @ r
+        s2 += (e * e).sum()
+        g0 += e @ grad
+        g1 += (e[:, None] * r).T @ grad
+        g2 += (e * e) @ grad
+    if m == -np.inf or s0 == 0.0:
+        nan = np.full(k, np.nan)
+        return ValueAndGrad(nan, np.zeros((k, d)), np.nan, np.zeros(d), 0.0)
+    sum_sq = s2 / s0**2
+    sum_sq_grad = 2 * g2 / s0**2 - 2 * sum_sq * g0 / s0
+    if normalized:
+        values = s1 / s0
+        grads = g1 / s0 - values[:, None] * g0[None, :] / s0
+    else:
+        scale = np.exp(m) / data.n_trials
+        values, grads = scale * s1, scale * g1
+    return ValueAndGrad(values, grads, float(sum_sq), sum_sq_grad, float(1.0 / sum_sq))

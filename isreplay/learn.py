@@ -1,0 +1,329 @@
+"""The live learning loop (thesis §2.6, §3.3): optimise on the estimate, run, append, repeat.
+
+Each iteration optimises the estimate over everything in the store, runs one trial
+with the chosen policy, and appends trial and policy to the same store (atomically),
+so an interrupted run loses nothing and a rerun continues where it stopped.
+
+Caches are updated incrementally: adding a trial to an n-trial store costs O(n)
+likelihood evaluations, one new row (the new trial under every behaviour policy) and
+one new column (every trial under the new policy) of the behaviour-likelihood
+matrix (:class:`IncrementalReplay`). The estimates of previously sampled policies
+(the search's starting points) are kept exactly for a bounded candidate set (the
+best and the most recent) every iteration and recomputed for all sampled policies
+whenever the store doubles, which keeps their cost O(n) per iteration amortised.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from typing import Callable, Literal
+
+import numpy as np
+
+from isreplay.data import Trial, TrialBatch
+from isreplay.errors import IsReplayError
+from isreplay.estimators import MixtureEstimator, ReplayData, behaviour_log_likelihoods, logsumexp_rows
+from isreplay.policies import Policy
+from isreplay.search import ConvergenceWarning, optimize_policy
+from isreplay.simulate import run_trial
+from isreplay.store import Store, policy_id_for
+
+CANDIDATES = 16
+
+
+# --------------------------------------------------------------------------- incremental mixture
+class IncrementalReplay:
+    """:class:`ReplayData` that grows a trial at a time with O(n) work per trial.
+
+    Keeps, for every trial i with a spec'd behaviour policy, the unnormalised mixture
+    log-sum Lᵢ = logsumexp_j log A(hⁱ, πʲ) over the policies of all such trials (with
+    multiplicity); log p̄(hⁱ) = Lᵢ − log n.
+    """
+
+    def __init__(self, data: ReplayData):
+        self.data = data
+        self.policies: list[Policy | None] = list(data.policies)
+        self.policy_ids: list[str] = list(data.policy_ids or [str(j) for j in range(len(self.policies))])
+        self.index = {pid: j for j, pid in enumerate(self.policy_ids)}
+        self.counts = np.bincount(data.policy_index[~data.propensity_trials], minlength=len(self.policies)).astype(float)
+        n_spec = int(self.counts.sum())
+        ld = data.log_density
+        self.log_sum = np.where(data.propensity_trials, ld, ld + (np.log(n_spec) if n_spec else 0.0))
+
+    @property
+    def n_spec(self) -> int:
+        return int(self.counts.sum())
+
+    def add(self, trial: Trial, policy: Policy, policy_id: str, trial_id: str | None = None) -> ReplayData:
+        """Append one trial gathered under ``policy``; returns the updated data."""
+        old = self.data
+        new_batch = TrialBatch.from_trials([trial], old.batch.n_actions, old.batch.n_observations, old.batch.sources)
+        j = self.index.get(policy_id)
+        if j is None:
+            j = len(self.policies)
+            self.policies.append(policy)
+            self.policy_ids.append(policy_id)
+            self.index[policy_id] = j
+            self.counts = np.append(self.counts, 0.0)
+        # new column: every old trial under the new trial's policy
+        col = policy.log_likelihood(old.batch) if old.n_trials else np.zeros(0)
+        spec_old = ~old.propensity_trials
+        log_sum = self.log_sum.copy()
+        log_sum[spec_old] = np.logaddexp(log_sum[spec_old], col[spec_old])
+        # new row: the new trial under every spec'd behaviour policy (with multiplicity)
+        self.counts[j] += 1
+        used = np.flatnonzero(self.counts > 0)
+        row = behaviour_log_likelihoods(new_batch, [self.policies[k] for k in used])
+        row += np.log(self.counts[used])[None, :]
+        log_sum = np.append(log_sum, logsumexp_rows(row))
+        self.log_sum = log_sum
+        batch = _concat(old.batch, new_batch)
+        prop = np.append(old.propensity_trials, False)
+        logged = None if old.logged_logp is None else np.append(old.logged_logp, np.nan)
+        data = ReplayData(
+            batch, self.policies, np.append(old.policy_index, j), logged, list(self.policy_ids),
+            None if old.trial_ids is None else list(old.trial_ids) + [trial_id or f"trial-{old.n_trials}"],
+        )
+        density = np.where(prop, log_sum, log_sum - np.log(self.n_spec))
+        data._log_density = density
+        self.data = data
+        return data
+
+
+def _concat(a: TrialBatch, b: TrialBatch) -> TrialBatch:
+    offsets = np.concatenate([a.offsets, b.offsets[1:] + a.offsets[-1]])
+    return TrialBatch(
+        np.concatenate([a.observations, b.observations]),
+        np.concatenate([a.actions, b.actions]),
+        np.concatenate([a.rewards, b.rewards]),
+        offsets, a.n_actions, a.n_observations, a.sources,
+        np.concatenate([a.returns, b.returns]),
+    )
+
+
+# --------------------------------------------------------------------------- sampled estimates
+class SampledEstimates:
+    """Estimates (value, Σ w̃²) of previously sampled policies, the search's starting points.
+
+    Exact for a bounded candidate set each iteration (the best ``k`` known and the ``k``
+    most recent policies), and for every sampled policy whenever the store has doubled
+    since the last full pass (O(n) amortised per trial).
+    """
+
+    def __init__(self, source: int, normalized: bool, k: int = CANDIDATES):
+        self.source, self.normalized, self.k = source, normalized, k
+        self.values: dict[int, tuple[float, float]] = {}
+        self.last_full = 0
+
+    def _estimate(self, data: ReplayData, j: int) -> tuple[float, float]:
+        e = MixtureEstimator(self.normalized).estimate(data.policies[j], data)
+        s = e.sources[data.batch.sources[self.source]]
+        return (s.value, s.sum_sq_weights)
+
+    def refresh(self, data: ReplayData, candidates: list[int]) -> dict[int, tuple[float, float]]:
+        n = data.n_trials
+        if n >= 2 * self.last_full or self.last_full == 0:
+            self.values = {j: self._estimate(data, j) for j in candidates}
+            self.last_full = max(n, 1)
+            return self.values
+        known = sorted((j for j in self.values if j in set(candidates)), key=lambda j: -self.values[j][0])
+        recent = candidates[-self.k:]
+        for j in set(known[: self.k]) | set(recent):
+            self.values[j] = self._estimate(data, j)
+        return self.values
+
+
+# --------------------------------------------------------------------------- the loop
+@dataclass(frozen=True)
+class Iteration:
+    trial_number: int
+    policy: Policy
+    policy_id: str
+    returns: np.ndarray
+    estimate: float | None
+    sum_sq_weights: float | None
+    converged: bool | None
+
+
+@dataclass
+class LearnResult:
+    iterations: list[Iteration] = field(default_factory=list)
+    best: Policy | None = None
+    best_estimate: float | None = None
+    n_trials: int = 0
+    stopped_stable: bool = False
+
+    def to_dict(self, sources: tuple[str, ...]) -> dict:
+        return {
+            "n_trials": self.n_trials,
+            "n_new_trials": len(self.iterations),
+            "best_estimate": self.best_estimate,
+            "best_policy": None if self.best is None else self.best.to_spec(),
+            "stopped_stable": self.stopped_stable,
+            "returns": [{s: float(it.returns[k]) for k, s in enumerate(sources)} for it in self.iterations],
+        }
+
+
+def _trial_seed(seed: int | None, k: int) -> int | None:
+    return None if seed is None else seed * 1_000_003 + k
+
+
+def learn(
+    env,
+    store: Store,
+    template: Policy,
+    n_trials: int,
+    *,
+    source: int = 0,
+    normalized: bool = True,
+    theta_max: float | None = None,
+    seed: int | None = None,
+    explore: Literal["greedy", "random"] = "greedy",
+    init: Policy | None = None,
+    random_policy: Callable[[np.random.Generator], Policy] | None = None,
+    until_stable: int | None = None,
+    progress: Callable[[Iteration], None] | None = None,
+) -> LearnResult:
+    """Run the importance-sampling learning loop until ``store`` holds ``n_trials`` trials.
+
+    Args:
+      template: a policy of the class to search (its shape; its values are the default
+        first policy when ``init`` is not given).
+      explore: ``greedy`` optimises the estimate (§2.6); ``random`` samples policies
+        with ``random_policy`` (the right-hand columns of thesis fig 2.4).
+      theta_max: controlled search (§3.3): only policies with Σ w̃² ≤ θ.
+      until_stable: stop early by the rule of §5.2.3 over a window of this many trials
+        (the thesis used 20; see :func:`is_stable`).
+    """
+    data = store.load()
+    inc = IncrementalReplay(data)
+    sampled = SampledEstimates(source, normalized)
+    result = LearnResult(n_trials=data.n_trials)
+    history: list[float] = []
+    chosen: list[np.ndarray] = []
+    for k in range(data.n_trials, n_trials):
+        rng = np.random.default_rng(_trial_seed(seed, k) if seed is not None else None)
+        est = ssq = conv = None
+        if inc.data.n_trials == 0:
+            policy = init or template
+        elif explore == "random":
+            if random_policy is None:
+                raise IsReplayError("random exploration needs a random_policy sampler")
+            policy = random_policy(rng)
+        else:
+            d = inc.data
+            cands = [j for j, p in enumerate(d.policies) if p is not None and type(p) is type(template)
+                     and p.n_params == template.n_params]
+            values = sampled.refresh(d, cands)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ConvergenceWarning)
+                res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max,
+                                      sampled_values=values)
+            policy, conv = res.policy, res.converged
+            s = res.estimate.sources[d.batch.sources[source]]
+            est, ssq = s.value, s.sum_sq_weights
+            result.best, result.best_estimate = policy, est
+        trial = run_trial(env, policy, rng, seed=_trial_seed(seed, k))
+        (tid,) = store.append([trial], policy)
+        pid = policy_id_for(policy.to_spec())
+        inc.add(trial, policy, pid, tid)
+        it = Iteration(k + 1, policy, pid, trial.returns, est, ssq, conv)
+        result.iterations.append(it)
+        result.n_trials = k + 1
+        if progress is not None:
+            progress(it)
+        if est is not None:
+            history.append(est)
+            chosen.append(policy.params)
+            if until_stable and is_stable(chosen, history, until_stable):
+                result.stopped_stable = True
+                break
+    if result.best is None and inc.data.n_trials:
+        # nothing optimised in this call (e.g. the store was already full): report the
+        # greedy optimum on the data as it stands
+        d = inc.data
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max)
+        result.best = res.policy
+        result.best_estimate = res.estimate.sources[d.batch.sources[source]].value
+    return result
+
+
+def is_stable(
+    params: list[np.ndarray], estimates: list[float], window: int = 20, param_tol: float = 0.01, value_tol: float = 0.1
+) -> bool:
+    """The stopping rule of thesis §5.2.3: on ``window`` consecutive trials no policy
+    parameter changed by more than ``param_tol`` and the estimated return of the chosen
+    policy changed by no more than ``value_tol``."""
+    if len(params) <= window or len(estimates) <= window:
+        return False
+    p = np.stack(params[-(window + 1):])
+    e = np.asarray(estimates[-(window + 1):])
+    return bool(np.all(np.abs(np.diff(p, axis=0)) <= param_tol) and np.all(np.abs(np.diff(e)) <= value_tol))
+
+
+# --------------------------------------------------------------------------- REINFORCE baseline
+def reinforce(
+    env,
+    store: Store,
+    init: Policy,
+    n_trials: int,
+    *,
+    source: int = 0,
+    seed: int | None = None,
+    step_size: float = 0.01,
+    step_decay: float = 0.0,
+    baseline: float | None = 0.9,
+    floor: float = 1e-3,
+    progress: Callable[[Iteration], None] | None = None,
+) -> LearnResult:
+    """REINFORCE (Williams 1992) through the same store and loop, as the thesis's baseline.
+
+    After each trial h: θ ← project(θ + α_t (R(h) − b) ∂ log A(h, π_θ)/∂θ), with step
+    size α_t = ``step_size`` / (1 + ``step_decay`` · t) and, when ``baseline`` is set,
+    b an exponential moving average of past returns with that decay (else b = 0).
+    Parameters are projected into the policy's constraint set (floored simplices or a
+    box). Rerunning on the same store replays the stored returns to rebuild θ and b,
+    so it continues where it stopped.
+    """
+    data = store.load()
+    policy = init
+    b = 0.0
+    constraints = init.constraints(floor)
+    theta = constraints.project(init.params)
+    policy = init.with_params(theta)
+    result = LearnResult(n_trials=data.n_trials)
+
+    def update(t: int, trial_batch: TrialBatch, ret: float) -> None:
+        nonlocal theta, policy, b
+        _, grad = policy.log_likelihood_grad(trial_batch)
+        alpha = step_size / (1.0 + step_decay * t)
+        adv = ret - (b if baseline is not None else 0.0)
+        theta = constraints.project(theta + alpha * adv * grad[0])
+        policy = policy.with_params(theta)
+        if baseline is not None:
+            b = ret if t == 0 else baseline * b + (1 - baseline) * ret
+
+    # replay what is stored (trials of this learner, in order) to rebuild θ and b
+    for t in range(data.n_trials):
+        if data.policies[data.policy_index[t]] is None:
+            continue
+        policy = data.policies[data.policy_index[t]]
+        theta = constraints.project(policy.params)
+        update(t, data.batch.subset(slice(t, t + 1)), float(data.batch.returns[t, source]))
+    for k in range(data.n_trials, n_trials):
+        rng = np.random.default_rng(_trial_seed(seed, k) if seed is not None else None)
+        trial = run_trial(env, policy, rng, seed=_trial_seed(seed, k))
+        store.append([trial], policy)
+        pid = policy_id_for(policy.to_spec())
+        it = Iteration(k + 1, policy, pid, trial.returns, None, None, None)
+        batch = TrialBatch.from_trials([trial], data.batch.n_actions, data.batch.n_observations, data.batch.sources)
+        update(k, batch, float(trial.returns[source]))
+        result.iterations.append(it)
+        result.n_trials = k + 1
+        if progress is not None:
+            progress(it)
+    result.best = policy
+    return result

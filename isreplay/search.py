@@ -1,0 +1,352 @@
+"""Greedy policy search on the importance-sampling estimate (thesis §2.6, §3.3).
+
+:func:`conjugate_gradient_ascent` maximises a function over a :class:`Constraints`
+set: conjugate-gradient ascent that uses the gradient's direction but not its
+magnitude (the estimate's derivative varies over orders of magnitude, thesis fig 2.4),
+a golden-section line search, and active sets: for each probability distribution the
+sum-to-one constraint is always active; a floor constraint (entry ≥ ε) becomes active
+when a line search reaches it and is released when the gradient points back into the
+feasible region; gradients are projected onto the active subspace; every point built
+during a line search is projected into the feasible region. Box constraints
+(Boltzmann weights) are handled the same way.
+
+:func:`optimize_policy` applies it to the estimate of one policy class, starting from
+the previously sampled policy with the best estimate, optionally restricted to the
+region where the variance proxy Σ w̃² ≤ θ (controlled search, §3.3).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from isreplay.errors import EstimationError, PolicyError
+from isreplay.estimators import Estimate, MixtureEstimator, ReplayData, estimate_value_and_grad
+from isreplay.policies.base import DEFAULT_FLOOR, Constraints, Policy
+
+GOLDEN = (math.sqrt(5) - 1) / 2  # 0.618...
+
+
+class ConvergenceWarning(UserWarning):
+    """The search stopped at its iteration limit before converging."""
+
+
+@dataclass(frozen=True)
+class AscentResult:
+    theta: np.ndarray
+    value: float
+    n_iterations: int
+    n_evaluations: int
+    converged: bool
+    message: str
+
+
+# --------------------------------------------------------------------------- active sets
+def _at_lower(x: np.ndarray, c: Constraints, tol: float = 1e-12) -> np.ndarray:
+    return x <= c.low + tol
+
+
+def _box_mask(c: Constraints) -> np.ndarray:
+    """Coordinates not in any simplex block."""
+    m = np.ones(c.dim, dtype=bool)
+    for s, e in c.blocks:
+        m[s:e] = False
+    return m
+
+
+def _update_active(x: np.ndarray, g: np.ndarray, c: Constraints, box: np.ndarray) -> np.ndarray:
+    """Bounds that are reached and that the gradient pushes against (active set)."""
+    active = np.zeros(c.dim, dtype=bool)
+    lo, hi = _at_lower(x, c), x >= c.high - 1e-12
+    active[box] = (lo[box] & (g[box] <= 0)) | (hi[box] & (g[box] >= 0))
+    for s, e in c.blocks:
+        at_floor = lo[s:e].copy()
+        # release floor constraints one by one while the gradient points inward
+        while True:
+            free = ~at_floor
+            if not free.any():
+                break
+            mean_free = g[s:e][free].mean()
+            candidates = np.flatnonzero(at_floor & (g[s:e] > mean_free + 1e-15))
+            if len(candidates) == 0:
+                break
+            at_floor[candidates[np.argmax(g[s:e][candidates])]] = False
+        active[s:e] = at_floor
+    return active
+
+
+def _project_direction(g: np.ndarray, active: np.ndarray, c: Constraints, box: np.ndarray) -> np.ndarray:
+    """Project a direction onto the subspace of the active constraints."""
+    d = np.where(active, 0.0, g).astype(float)
+    for s, e in c.blocks:
+        free = ~active[s:e]
+        block = d[s:e]
+        if free.sum() <= 1:
+            block[:] = 0.0
+        else:
+            block[free] -= block[free].mean()  # keep Σ = 1
+    return d
+
+
+# --------------------------------------------------------------------------- ascent
+def conjugate_gradient_ascent(
+    fun: Callable[[np.ndarray, bool], tuple[float, np.ndarray | None]],
+    x0: np.ndarray,
+    constraints: Constraints,
+    *,
+    max_iter: int = 100,
+    ftol: float = 1e-9,
+    line_search_tol: float = 1e-4,
+    initial_step: float = 0.05,
+) -> AscentResult:
+    """Maximise ``fun`` over ``constraints`` (thesis §2.6).
+
+    ``fun(theta, need_grad)`` returns ``(value, gradient or None)``; a value of
+    ``-inf`` marks a point outside any extra feasible region (e.g. controlled search).
+    Directions are Polak–Ribière conjugates of the *normalised* projected gradient;
+    the step is chosen by bracketing and golden-section search along the projected
+    path ``project(x + α d)``.
+    """
+    c = constraints
+    box = _box_mask(c)
+    x = c.project(np.asarray(x0, dtype=float))
+    n_eval = 0
+
+    def value(theta: np.ndarray) -> float:
+        nonlocal n_eval
+        n_eval += 1
+        v, _ = fun(theta, False)
+        return -math.inf if v is None or not np.isfinite(v) else float(v)
+
+    n_eval += 1
+    f, g = fun(x, True)
+    if not np.isfinite(f):
+        return AscentResult(x, float(f), 0, n_eval, False, "the starting point is infeasible")
+    d_prev = u_prev = None
+    prev_active = None
+    scale = float(np.sqrt(len(c.blocks) * 2.0 + np.sum(np.minimum(c.high - c.low, 1e6)[box] ** 2))) or 1.0
+    step = initial_step * scale
+    message, converged = "iteration limit reached", False
+    it = 0
+    for it in range(1, max_iter + 1):
+        active = _update_active(x, g, c, box)
+        gp = _project_direction(g, active, c, box)
+        norm = float(np.linalg.norm(gp))
+        if norm < 1e-14 or not np.isfinite(norm):
+            message, converged = "projected gradient is zero", True
+            break
+        u = gp / norm
+        d = u
+        if d_prev is not None and prev_active is not None and np.array_equal(active, prev_active):
+            beta = max(0.0, float(u @ (u - u_prev)))  # Polak–Ribière on unit gradients
+            cand = _project_direction(u + beta * d_prev, active, c, box)
+            if float(cand @ u) > 0:
+                d = cand / np.linalg.norm(cand)
+        alpha, x_new, f_new = _line_search(value, x, f, d, c, step, scale, line_search_tol)
+        if f_new <= f + ftol * (1 + abs(f)) and d is not u:
+            alpha, x_new, f_new = _line_search(value, x, f, u, c, step, scale, line_search_tol)
+            d = u
+        if f_new <= f + ftol * (1 + abs(f)):
+            message, converged = "no further improvement along the projected gradient", True
+            break
+        step = max(alpha, 1e-6 * scale)
+        x, f = x_new, f_new
+        n_eval += 1
+        f_chk, g = fun(x, True)
+        d_prev, u_prev, prev_active = d, u, active
+    if not converged:
+        warnings.warn(f"policy search did not converge in {max_iter} iterations", ConvergenceWarning, stacklevel=2)
+    return AscentResult(x, float(f), it, n_eval, converged, message)
+
+
+def _line_search(value, x, f0, d, c: Constraints, step, scale, tol):
+    """Bracket then golden-section search of φ(α) = value(project(x + α d)), α ≥ 0."""
+    cap = 2.0 * scale
+
+    def point(a):
+        return c.project(x + a * d)
+
+    def phi(a):
+        return value(point(a))
+
+    a, b = 0.0, min(step, cap)
+    fb = phi(b)
+    shrink = 0
+    while fb <= f0 and shrink < 30:  # no improvement: shrink towards 0
+        b /= 4.0
+        fb = phi(b)
+        shrink += 1
+        if b < 1e-12 * scale:
+            return 0.0, x, f0
+    if fb <= f0:
+        return 0.0, x, f0
+    fa = f0
+    # expand while improving
+    cpt = b + (1 + GOLDEN) * (b - a)
+    fc = phi(min(cpt, cap))
+    cpt = min(cpt, cap)
+    while fc > fb and cpt < cap:
+        a, fa, b, fb = b, fb, cpt, fc
+        cpt = min(b + (1 + GOLDEN) * (b - a), cap)
+        fc = phi(cpt)
+    if fc > fb:  # improving up to the cap
+        return cpt, point(cpt), fc
+    # golden-section on [a, cpt] with interior b
+    lo, hi = a, cpt
+    x1 = hi - GOLDEN * (hi - lo)
+    x2 = lo + GOLDEN * (hi - lo)
+    f1, f2 = phi(x1), phi(x2)
+    best_a, best_f = (b, fb)
+    while hi - lo > tol * max(scale, 1e-12):
+        if f1 >= f2:
+            hi, x2, f2 = x2, x1, f1
+            x1 = hi - GOLDEN * (hi - lo)
+            f1 = phi(x1)
+        else:
+            lo, x1, f1 = x1, x2, f2
+            x2 = lo + GOLDEN * (hi - lo)
+            f2 = phi(x2)
+        for aa, ff in ((x1, f1), (x2, f2)):
+            if ff > best_f:
+                best_a, best_f = aa, ff
+    return best_a, point(best_a), best_f
+
+
+# --------------------------------------------------------------------------- policies
+@dataclass(frozen=True)
+class SearchResult:
+    """The outcome of :func:`optimize_policy`."""
+
+    policy: Policy
+    estimate: Estimate
+    objective: float
+    converged: bool
+    n_iterations: int
+    n_evaluations: int
+    message: str
+    start: str
+    reused_sampled_policy: bool = False
+
+    def to_dict(self) -> dict:
+        d = self.estimate.to_dict()
+        d.update(
+            objective=self.objective,
+            converged=self.converged,
+            n_iterations=self.n_iterations,
+            n_evaluations=self.n_evaluations,
+            message=self.message,
+            start=self.start,
+            reused_sampled_policy=self.reused_sampled_policy,
+            policy=self.policy.to_spec(),
+        )
+        return d
+
+
+@dataclass
+class EstimateObjective:
+    """θ ↦ the estimate of one source for ``template.with_params(θ)`` (and its gradient).
+
+    With ``theta_max`` set, points whose variance proxy Σ w̃² exceeds it score −inf
+    (controlled search, thesis §3.3).
+    """
+
+    data: ReplayData
+    template: Policy
+    source: int = 0
+    normalized: bool = True
+    theta_max: float | None = None
+    weights: np.ndarray | None = None  # optional weights over sources (weighted sum)
+
+    def __call__(self, theta: np.ndarray, need_grad: bool = True) -> tuple[float, np.ndarray | None]:
+        try:
+            pol = self.template.with_params(theta)
+        except PolicyError:
+            return -math.inf, None
+        vg = estimate_value_and_grad(pol, self.data, self.normalized)
+        if self.weights is not None:
+            f, g = float(self.weights @ vg.values), self.weights @ vg.grads
+        else:
+            f, g = float(vg.values[self.source]), vg.grads[self.source]
+        if not np.isfinite(f) or (self.theta_max is not None and vg.sum_sq > self.theta_max):
+            return -math.inf, None
+        return f, g
+
+
+def sampled_starts(data: ReplayData, template: Policy) -> list[int]:
+    """Indices of the stored behaviour policies that can start a search of ``template``'s class."""
+    return [
+        j for j, p in enumerate(data.policies)
+        if p is not None and type(p) is type(template) and p.n_params == template.n_params
+        and p.constraints().blocks == template.constraints().blocks
+    ]
+
+
+def optimize_policy(
+    data: ReplayData,
+    template: Policy,
+    *,
+    source: int | str = 0,
+    normalized: bool = True,
+    theta_max: float | None = None,
+    floor: float = DEFAULT_FLOOR,
+    start: Policy | None = None,
+    sampled_values: dict[int, tuple[float, float]] | None = None,
+    max_iter: int = 100,
+) -> SearchResult:
+    """Greedy search (§2.6) of ``template``'s class on the estimate of one source.
+
+    The search starts from ``start`` or else from the previously sampled policy of the
+    same class with the best estimate (``sampled_values`` may supply those estimates,
+    ``{policy index: (value, Σ w̃²)}``, e.g. kept up to date by the learning loop);
+    with ``theta_max`` only policies with Σ w̃² ≤ θ count, and when no sampled policy
+    qualifies the best sampled policy is reused as is (§3.3).
+    """
+    if isinstance(source, str):
+        if source not in data.batch.sources:
+            raise EstimationError(f"unknown source {source!r} (sources: {', '.join(data.batch.sources)})")
+        source = data.batch.sources.index(source)
+    estimator = MixtureEstimator(normalized=normalized)
+    objective = EstimateObjective(data, template, source, normalized, theta_max)
+    constraints = template.constraints(floor)
+    start_label = "given policy"
+    reuse = None
+    if start is None:
+        cands = sampled_starts(data, template)
+        if sampled_values is None:
+            sampled_values = {}
+            for j in cands:
+                e = estimator.estimate(data.policies[j], data)
+                name = data.batch.sources[source]
+                sampled_values[j] = (e.sources[name].value, e.sources[name].sum_sq_weights)
+        vals = {j: v for j, v in sampled_values.items() if j in set(cands) and np.isfinite(v[0])}
+        ok = {j: v for j, v in vals.items() if theta_max is None or v[1] <= theta_max}
+        if ok:
+            j = max(ok, key=lambda k: ok[k][0])
+            start = data.policies[j]
+            start_label = f"sampled policy {data.policy_ids[j] if data.policy_ids else j}"
+        elif vals:  # controlled search with no qualifying region: reuse the best sampled policy
+            j = max(vals, key=lambda k: vals[k][0])
+            reuse = data.policies[j]
+            start_label = f"sampled policy {data.policy_ids[j] if data.policy_ids else j}"
+        else:
+            start = template
+            start_label = "initial policy"
+    if reuse is not None:
+        est = estimator.estimate(reuse, data)
+        name = data.batch.sources[source]
+        return SearchResult(reuse, est, est.sources[name].value, True, 0, 0,
+                            "no sampled policy meets the variance bound; reusing the best sampled policy",
+                            start_label, reused_sampled_policy=True)
+    x0 = constraints.project(start.params)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ConvergenceWarning)
+        res = conjugate_gradient_ascent(objective, x0, constraints, max_iter=max_iter)
+    for w in caught:
+        warnings.warn(w.message, w.category, stacklevel=2)
+    best = template.with_params(res.theta)
+    est = estimator.estimate(best, data)
+    return SearchResult(best, est, res.value, res.converged, res.n_iterations, res.n_evaluations, res.message, start_label)
