@@ -12,10 +12,17 @@ from typing import Any
 
 from isreplay.errors import PolicyError
 from isreplay.policies.base import DEFAULT_FLOOR, Constraints, Controller, Policy
+from isreplay.policies.boltzmann import BoltzmannPolicy
+from isreplay.policies.features import FEATURE_MAPS, FeatureMap, get_feature_map
+from isreplay.policies.fsc import FSCPolicy
+from isreplay.policies.mixture import MixturePolicy
 from isreplay.policies.tabular import TabularPolicy
 
 POLICY_CLASSES: dict[str, type[Policy]] = {
     TabularPolicy.kind: TabularPolicy,
+    FSCPolicy.kind: FSCPolicy,
+    BoltzmannPolicy.kind: BoltzmannPolicy,
+    MixturePolicy.kind: MixturePolicy,
 }
 
 
@@ -59,11 +66,17 @@ def save_policy(policy: Policy, path: str | Path) -> None:
 
 __all__ = [
     "DEFAULT_FLOOR",
+    "BoltzmannPolicy",
     "Constraints",
     "Controller",
+    "FEATURE_MAPS",
+    "FSCPolicy",
+    "FeatureMap",
+    "MixturePolicy",
     "Policy",
     "POLICY_CLASSES",
     "TabularPolicy",
+    "get_feature_map",
     "load_policy",
     "policy_from_spec",
     "register_policy_class",
