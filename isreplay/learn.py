@@ -23,9 +23,9 @@ import numpy as np
 
 from isreplay.data import Trial, TrialBatch
 from isreplay.errors import IsReplayError
-from isreplay.estimators import MixtureEstimator, ReplayData, behaviour_log_likelihoods, logsumexp_rows
+from isreplay.estimators import ReplayData, behaviour_log_likelihoods, logsumexp_rows
 from isreplay.policies import Policy
-from isreplay.search import ConvergenceWarning, optimize_policy
+from isreplay.search import ConvergenceWarning, optimize_policy, sampled_value
 from isreplay.simulate import run_trial
 from isreplay.store import Store, policy_id_for
 
@@ -117,9 +117,7 @@ class SampledEstimates:
         self.last_full = 0
 
     def _estimate(self, data: ReplayData, j: int) -> tuple[float, float]:
-        e = MixtureEstimator(self.normalized).estimate(data.policies[j], data)
-        s = e.sources[data.batch.sources[self.source]]
-        return (s.value, s.sum_sq_weights)
+        return sampled_value(data.policies[j], data, self.source, self.normalized)
 
     def refresh(self, data: ReplayData, candidates: list[int]) -> dict[int, tuple[float, float]]:
         n = data.n_trials

@@ -276,6 +276,15 @@ class EstimateObjective:
         return f, g
 
 
+def sampled_value(policy: Policy, data: ReplayData, source: int, normalized: bool = True) -> tuple[float, float]:
+    """(estimate of one source, Σ w̃² of the normalised weights) for a policy; NaNs if degenerate."""
+    sums = MixtureEstimator(normalized).weight_sums(policy, data)
+    if sums.degenerate:
+        return (float("nan"), float("nan"))
+    value = sums.normalized() if normalized else sums.unnormalized()
+    return (float(value[source]), float(sums.sum_sq_normalized()))
+
+
 def sampled_starts(data: ReplayData, template: Policy) -> list[int]:
     """Indices of the stored behaviour policies that can start a search of ``template``'s class."""
     return [
@@ -317,11 +326,7 @@ def optimize_policy(
     if start is None:
         cands = sampled_starts(data, template)
         if sampled_values is None:
-            sampled_values = {}
-            for j in cands:
-                e = estimator.estimate(data.policies[j], data)
-                name = data.batch.sources[source]
-                sampled_values[j] = (e.sources[name].value, e.sources[name].sum_sq_weights)
+            sampled_values = {j: sampled_value(data.policies[j], data, source, normalized) for j in cands}
         vals = {j: v for j, v in sampled_values.items() if j in set(cands) and np.isfinite(v[0])}
         ok = {j: v for j, v in vals.items() if theta_max is None or v[1] <= theta_max}
         if ok:
