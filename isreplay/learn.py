@@ -182,6 +182,7 @@ def learn(
     random_policy: Callable[[np.random.Generator], Policy] | None = None,
     until_stable: int | None = None,
     progress: Callable[[Iteration], None] | None = None,
+    choose: Callable[[ReplayData], tuple[Policy, float | None, float | None, bool]] | None = None,
 ) -> LearnResult:
     """Run the importance-sampling learning loop until ``store`` holds ``n_trials`` trials.
 
@@ -193,6 +194,8 @@ def learn(
       theta_max: controlled search (§3.3): only policies with Σ w̃² ≤ θ.
       until_stable: stop early by the rule of §5.2.3 over a window of this many trials
         (the thesis used 20; see :func:`is_stable`).
+      choose: replaces the single-source search: ``choose(data)`` returns
+        ``(policy, estimate, Σ w̃², converged)`` (multiple objectives, thesis ch. 4).
     """
     data = store.load()
     inc = IncrementalReplay(data)
@@ -209,6 +212,9 @@ def learn(
             if random_policy is None:
                 raise IsReplayError("random exploration needs a random_policy sampler")
             policy = random_policy(rng)
+        elif choose is not None:
+            policy, est, ssq, conv = choose(inc.data)
+            result.best, result.best_estimate = policy, est
         else:
             d = inc.data
             cands = [j for j, p in enumerate(d.policies) if p is not None and type(p) is type(template)
@@ -241,6 +247,9 @@ def learn(
         # nothing optimised in this call (e.g. the store was already full): report the
         # greedy optimum on the data as it stands
         d = inc.data
+        if choose is not None:
+            result.best, result.best_estimate, _, _ = choose(d)
+            return result
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
             res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max)
