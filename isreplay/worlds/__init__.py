@@ -1,7 +1,8 @@
 """The worlds of the thesis as Gymnasium environments (``shared/worlds.md``).
 
-Every world is a :class:`FiniteWorldEnv` running a :class:`FiniteModel`, registered
-with Gymnasium under the ``isreplay/`` namespace at import. :func:`make_env` builds a
+Every world but the robot collision world (continuous positions) is a
+:class:`FiniteWorldEnv` running a :class:`FiniteModel` (those are :data:`FINITE_WORLDS`);
+all are registered with Gymnasium under the ``isreplay/`` namespace at import. :func:`make_env` builds a
 registered world or a user's own (``"module:callable"``), optionally with external
 memory; :func:`finite_model` and :func:`reward_sources` read what exact evaluation and
 the data layer need through any Gymnasium wrappers.
@@ -22,6 +23,7 @@ from isreplay.worlds.leftright import LeftRightEnv, LeftRightFullEnv, leftright_
 from isreplay.worlds.loadunload import BlindLoadUnloadEnv, LoadUnloadEnv, loadunload_model
 from isreplay.worlds.memory import ExternalMemory, external_memory_model
 from isreplay.worlds.model import FiniteModel, FiniteWorldEnv, deterministic_model
+from isreplay.worlds.robot import RobotCollisionEnv
 
 #: Registered world id → one-line description.
 WORLDS: dict[str, str] = {
@@ -30,7 +32,17 @@ WORLDS: dict[str, str] = {
     "isreplay/LoadUnload-v0": "load-unload, 5 cells, hidden load; optimum 13 deliveries in T=100 (thesis §3.1.4)",
     "isreplay/BlindLoadUnload-v0": "blind load-unload, 3 cells, one observation; optimum 25 in T=100 (thesis fig 3.3)",
     "isreplay/Cooperate-v0": "cooperate world, two reward sources, T=20 (thesis §4.2.3)",
+    "isreplay/RobotCollision-v0": "robot collision world, continuous (x, y), goal vs collisions, T=20 (thesis §4.3.2)",
 }
+
+#: The registered worlds with a finite model (``finite_model`` and exact evaluation work).
+FINITE_WORLDS: tuple[str, ...] = (
+    "isreplay/LeftRight-v0",
+    "isreplay/LeftRightFull-v0",
+    "isreplay/LoadUnload-v0",
+    "isreplay/BlindLoadUnload-v0",
+    "isreplay/Cooperate-v0",
+)
 
 _ENTRY_POINTS: dict[str, str] = {
     "isreplay/LeftRight-v0": "isreplay.worlds.leftright:LeftRightEnv",
@@ -38,6 +50,7 @@ _ENTRY_POINTS: dict[str, str] = {
     "isreplay/LoadUnload-v0": "isreplay.worlds.loadunload:LoadUnloadEnv",
     "isreplay/BlindLoadUnload-v0": "isreplay.worlds.loadunload:BlindLoadUnloadEnv",
     "isreplay/Cooperate-v0": "isreplay.worlds.cooperate:CooperateEnv",
+    "isreplay/RobotCollision-v0": "isreplay.worlds.robot:RobotCollisionEnv",
 }
 
 
@@ -184,6 +197,7 @@ def default_features(env: gymnasium.Env) -> str | None:
 register_worlds()
 
 __all__ = [
+    "FINITE_WORLDS",
     "WORLDS",
     "BlindLoadUnloadEnv",
     "CooperateEnv",
@@ -193,6 +207,7 @@ __all__ = [
     "LeftRightEnv",
     "LeftRightFullEnv",
     "LoadUnloadEnv",
+    "RobotCollisionEnv",
     "cooperate_model",
     "default_features",
     "deterministic_model",

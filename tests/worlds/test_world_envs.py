@@ -18,6 +18,7 @@ from gymnasium.utils.env_checker import check_env
 
 from isreplay.errors import WorldError
 from isreplay.worlds import (
+    FINITE_WORLDS,
     WORLDS,
     ExternalMemory,
     FiniteModel,
@@ -85,7 +86,7 @@ def test_check_env_stochastic_finite_world():
     _check_quietly(FiniteWorldEnv(random_model(np.random.default_rng(0))), (VECTOR_REWARD_WARNING, "render modes"))
 
 
-@pytest.mark.parametrize("env_id", list(WORLDS))
+@pytest.mark.parametrize("env_id", list(FINITE_WORLDS))
 def test_spaces_sources_and_horizon(env_id):
     env = make_env(env_id)
     base = env.unwrapped
@@ -108,7 +109,7 @@ def test_spaces_sources_and_horizon(env_id):
         base.step(0)
 
 
-@pytest.mark.parametrize("env_id", list(WORLDS))
+@pytest.mark.parametrize("env_id", list(FINITE_WORLDS))
 def test_model_describes_step(env_id):
     """Every transition the simulator makes has positive model probability and the model's reward."""
     env = make_env(env_id)
@@ -142,7 +143,7 @@ def _trajectory(env, seed: int, n_steps: int | None = None):
     return out
 
 
-@pytest.mark.parametrize("env_id", list(WORLDS))
+@pytest.mark.parametrize("env_id", list(FINITE_WORLDS))
 def test_seeded_determinism(env_id):
     assert _trajectory(make_env(env_id), 7) == _trajectory(make_env(env_id), 7)
 
