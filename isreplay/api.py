@@ -7,7 +7,7 @@ objects) and raises :class:`isreplay.errors.IsReplayError` subclasses on bad inp
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -299,17 +299,58 @@ def evaluate_in_env(
     env_kwargs: dict | None = None, external_memory: int | None = None, progress=None,
 ) -> dict:
     """Monte Carlo evaluation: the mean return per source over ``n_trials`` separate trials."""
-    from isreplay.worlds import make_env, reward_sources
+    from isreplay.evaluate import evaluate_policy
+    from isreplay.worlds import make_env
 
     env = make_env(env_id, env_kwargs, external_memory=external_memory)
     pol = _policy_arg(policy, getattr(env.unwrapped, "default_features", None))
     _check_fits(pol, env)
-    trials = run_trials(env, pol, n_trials, seed=seed, progress=progress)
-    r = np.stack([t.returns for t in trials])
-    se = r.std(axis=0, ddof=1) / np.sqrt(n_trials) if n_trials > 1 else np.full(r.shape[1], np.nan)
-    return {
-        "env": env_id,
-        "n_trials": n_trials,
-        "sources": {name: {"value": float(r[:, k].mean()), "stderr": float(se[k]), "std": float(r[:, k].std(ddof=1)) if n_trials > 1 else float("nan")}
-                    for k, name in enumerate(reward_sources(env))},
-    }
+    result = evaluate_policy(env, pol, n_trials, seed=seed, progress=progress)
+    return {"env": env_id, **result}
+
+
+def surface_from_store(
+    store: str | Path,
+    target: Policy | str | Path,
+    vary: Sequence[str],
+    *,
+    normalized: bool = True,
+    exact: bool = False,
+    out: str | Path | None = None,
+    source: str | None = None,
+):
+    """The estimated return surface of ``target`` over one or two of its parameters (and a plot).
+
+    ``vary`` holds one or two strings such as ``probs[0][0]=0:1:51`` (see
+    :func:`isreplay.surface.parse_vary`); with ``exact`` the world's exact surface is added.
+    """
+    from isreplay.surface import behaviour_points, estimate_surface, parse_vary
+
+    s = Store.open(store)
+    pol = _policy_arg(target, s.info.default_features)
+    obs = s.info.observation_space
+    try:
+        pol.check_spaces(obs.n if obs.discrete else None, s.info.action_space.n)
+    except PolicyError as e:
+        raise PolicyError(f"target does not fit the store: {e}") from None
+    if not 1 <= len(vary) <= 2:
+        raise PolicyError("give one or two --vary axes")
+    axes = [parse_vary(v, pol) for v in vary]
+    data = s.load()
+    if data.n_trials == 0:
+        raise StoreError(f"{store}: the store holds no trials")
+    model = None
+    if exact:
+        from isreplay.worlds import finite_model, make_env
+
+        if not s.info.world_id:
+            raise StoreError(f"{store}: the store does not name its world, so --exact cannot build it")
+        model = finite_model(make_env(s.info.world_id, s.info.world_kwargs, external_memory=s.info.external_memory))
+    if source is not None and source not in s.info.sources:
+        raise StoreError(f"unknown source {source!r} (sources: {', '.join(s.info.sources)})")
+    result = estimate_surface(data, pol, axes, normalized=normalized, exact_model=model)
+    if out is not None:
+        from isreplay.plots import plot_surface
+
+        plot_surface(result, out, source=source, points=behaviour_points(data, pol, axes))
+    return result

@@ -335,6 +335,36 @@ def evaluate(
         typer.echo(f"  {name}: {_fmt(s['value'])} ± {_fmt(s['stderr'])}")
 
 
+@app.command()
+def surface(
+    store: Annotated[Path, typer.Argument(help="Store directory.")],
+    target: Annotated[Path, typer.Option("--target", help="Policy whose parameters are varied (JSON file); the others stay fixed.")],
+    vary: Annotated[
+        list[str],
+        typer.Option("--vary", help="A parameter and its grid, e.g. 'probs[0][0]=0:1:51' or 'weights[1]=-2:2:41'; give one or two."),
+    ],
+    out: Annotated[Path, typer.Option("--out", help="Where to write the plot (PNG).")],
+    exact: Annotated[bool, typer.Option("--exact", help="Add the true surface (finite worlds).")] = False,
+    estimator: EstimatorOpt = EstimatorName.normalized,
+    source: Annotated[Optional[str], typer.Option("--source", help="Source to plot (default: the first).")] = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """The estimated return surface over one or two policy parameters, beside its variance proxy."""
+    from isreplay.api import surface_from_store
+
+    result = surface_from_store(store, target, vary, normalized=estimator is EstimatorName.normalized, exact=exact,
+                                out=out, source=source)
+    d = result.to_dict()
+    d["out"] = str(out)
+    if as_json:
+        _print_json(d)
+        return
+    typer.echo(f"surface over {' x '.join(a.label for a in result.axes)} ({' x '.join(map(str, result.shape))} points)")
+    name = source or result.sources[0]
+    typer.echo(f"  {name}: largest estimate at {result.argmax(name)}" + (f", largest exact value at {result.argmax(name, exact=True)}" if exact else ""))
+    typer.echo(f"wrote {out}")
+
+
 # --------------------------------------------------------------------------- entry point
 def main(argv: list[str] | None = None) -> None:
     """Console-script entry point: one-line errors, exit 1 for bad data, 2 for bad usage."""

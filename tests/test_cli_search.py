@@ -1,0 +1,89 @@
+"""CLI: optimize, learn, evaluate and surface."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from isreplay.cli import main
+from isreplay.store import Store
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+
+
+def run(capsys, *args):
+    with pytest.raises(SystemExit) as exc:
+        main([str(a) for a in args])
+    out = capsys.readouterr()
+    return exc.value.code, out.out, out.err
+
+
+@pytest.fixture
+def store(tmp_path):
+    dst = tmp_path / "store"
+    shutil.copytree(DATA / "leftright-store", dst)
+    shutil.rmtree(dst / ".cache", ignore_errors=True)
+    return dst
+
+
+def test_optimize_writes_the_best_policy_and_reports_its_estimate(capsys, store, tmp_path):
+    out = tmp_path / "best.json"
+    code, stdout, err = run(capsys, "optimize", store, "--policy-class", "tabular", "--out", out, "--json")
+    assert code == 0, err
+    d = json.loads(stdout)
+    assert {"value", "ess", "sum_sq_weights"} <= set(d["sources"]["reward"])
+    spec = json.loads(out.read_text())
+    assert spec["class"] == "tabular" and spec == d["policy"]
+    # the written policy's estimate is what optimize reported
+    code, stdout, _ = run(capsys, "estimate", store, "--target", out, "--json")
+    assert json.loads(stdout)["sources"]["reward"]["value"] == pytest.approx(d["sources"]["reward"]["value"], rel=1e-9)
+    # controlled search respects θ
+    code, stdout, _ = run(capsys, "optimize", store, "--policy-class", "tabular", "--theta", "0.2", "--out", out, "--json")
+    assert code == 0 and json.loads(stdout)["sources"]["reward"]["sum_sq_weights"] <= 0.2 + 1e-9
+
+
+def test_optimize_bad_usage(capsys, store, tmp_path):
+    code, _, err = run(capsys, "optimize", store, "--policy-class", "neural", "--out", tmp_path / "b.json")
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    code, _, err = run(capsys, "optimize", store, "--policy-class", "tabular", "--maximize", "profit", "--out", tmp_path / "b.json")
+    assert code == 1 and "unknown source" in err
+
+
+def test_learn_evaluate_and_exact_agree(capsys, tmp_path):
+    s, best = tmp_path / "s", tmp_path / "best.json"
+    code, stdout, err = run(capsys, "learn", "isreplay/LoadUnload-v0", "--store", s, "--policy-class", "fsc", "--memory-states", "2",
+                            "--trials", "6", "--seed", "3", "--out", best, "--json")
+    assert code == 0, err
+    d = json.loads(stdout)
+    assert d["n_trials"] == 6 and len(d["returns"]) == 6
+    assert Store.open(s).load().n_trials == 6
+    code, stdout, _ = run(capsys, "evaluate", "isreplay/LoadUnload-v0", "--policy", best, "--trials", "4000", "--seed", "1", "--json")
+    ev = json.loads(stdout)["sources"]["deliveries"]
+    code, stdout, _ = run(capsys, "exact", "isreplay/LoadUnload-v0", "--policy", best, "--json")
+    ex = json.loads(stdout)["sources"]["deliveries"]["value"]
+    assert abs(ev["value"] - ex) <= 4 * ev["stderr"] + 1e-9
+
+
+def test_learn_reinforce_with_external_memory(capsys, tmp_path):
+    code, stdout, err = run(capsys, "learn", "isreplay/LoadUnload-v0", "--store", tmp_path / "s", "--policy-class", "tabular",
+                            "--learner", "reinforce", "--external-memory", "2", "--trials", "5", "--seed", "0", "--json")
+    assert code == 0, err
+    assert json.loads(stdout)["n_trials"] == 5
+    assert Store.open(tmp_path / "s").info.external_memory == 2
+
+
+def test_surface_plot_and_json(capsys, store, tmp_path):
+    png = tmp_path / "surface.png"
+    code, stdout, err = run(capsys, "surface", store, "--target", DATA / "target.json", "--vary", "probs[0][0]=0:1:11",
+                            "--vary", "probs[1][0]=0:1:11", "--exact", "--out", png, "--json")
+    assert code == 0, err
+    d = json.loads(stdout)
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+    grid = d["sources"]["reward"]["value"]
+    assert len(grid) == 11 and len(grid[0]) == 11
+    assert d["exact"] is not None
+    code, _, err = run(capsys, "surface", store, "--target", DATA / "target.json", "--vary", "nonsense", "--out", png)
+    assert code == 1 and len(err.strip().splitlines()) == 1
