@@ -12,7 +12,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from isreplay.errors import PolicyError, StoreError
-from isreplay.estimators import Estimate, MixtureEstimator
+from isreplay.estimators import Estimate, MixtureEstimator, ReplayData
 from isreplay.policies import Policy, load_policy
 from isreplay.simulate import run_trials
 from isreplay.store import SpaceInfo, Store, StoreInfo
@@ -212,25 +212,100 @@ def optimize_store(
     theta: float | None = None,
     normalized: bool = True,
     floor: float | None = None,
+    constraints: Sequence[str] = (),
+    method: str | None = None,
+    weights: Sequence[float] | None = None,
+    beta: Sequence[float] | None = None,
     out: str | Path | None = None,
 ):
-    """Greedy search (thesis §2.6, §3.3) on the estimate from every trial in ``store``."""
+    """Search on the estimate from every trial in ``store``.
+
+    One source: greedy search (thesis §2.6, §3.3); with ``constraints`` (``'SOURCE>=V'``)
+    bounded maximisation (§4.3); ``method`` ``joint``/``sum``/``mixture`` with ``weights``
+    for several sources (§4.2, fig 4.3). Returns a :class:`~isreplay.search.SearchResult`
+    or a :class:`~isreplay.multi.MultiResult` (both have ``.policy`` and ``.to_dict()``).
+    """
     from isreplay.policies import DEFAULT_FLOOR, save_policy
-    from isreplay.search import optimize_policy
 
     s = Store.open(store)
     data = s.load()
     if data.n_trials == 0:
         raise StoreError(f"{store}: the store holds no trials")
     template, _ = policy_template(policy_class, s.info, memory_states, features)
-    source = _source_index(s.info, maximize)
-    result = optimize_policy(data, template, source=source, normalized=normalized, theta_max=theta,
-                             floor=DEFAULT_FLOOR if floor is None else floor)
+    choose = make_chooser(s.info, template, maximize=maximize, theta=theta, normalized=normalized,
+                          floor=DEFAULT_FLOOR if floor is None else floor, constraints=constraints,
+                          method=method, weights=weights, beta=beta)
+    result = choose.run(data)
     if data._log_density is not None:
         s.save_cache(data)
     if out is not None:
         save_policy(result.policy, out)
     return result
+
+
+class make_chooser:
+    """The next-policy rule of ``optimize`` and ``learn``: one source, bounded, or several."""
+
+    def __init__(self, info: StoreInfo, template: Policy, *, maximize=None, theta=None, normalized=True,
+                 floor=None, constraints=(), method=None, weights=None, beta=None):
+        from isreplay.multi import Bound
+        from isreplay.policies import DEFAULT_FLOOR
+
+        self.template, self.theta, self.normalized = template, theta, normalized
+        self.floor = DEFAULT_FLOOR if floor is None else floor
+        self.bounds = tuple(Bound.parse(c) for c in constraints)
+        for b in self.bounds:
+            _source_index(info, b.source)
+        if method is None:
+            method = "joint" if weights is not None and maximize is None else "single"
+        self.method = method
+        self.weights, self.beta = weights, beta
+        if method == "single":
+            self.source = _source_index(info, maximize if maximize is not None else (
+                None if len(info.sources) == 1 else _first_unconstrained(info, self.bounds)))
+        else:
+            if weights is None:
+                raise PolicyError(f"--method {method} needs --weights (one per source: {', '.join(info.sources)})")
+            if len(weights) != len(info.sources):
+                raise PolicyError(f"--weights needs {len(info.sources)} numbers ({', '.join(info.sources)}), got {len(weights)}")
+            if beta is not None and len(beta) != len(info.sources):
+                raise PolicyError(f"--beta needs {len(info.sources)} numbers, got {len(beta)}")
+            self.source = 0
+        self.sources = info.sources
+
+    @property
+    def simple(self) -> bool:
+        return self.method == "single" and not self.bounds
+
+    def run(self, data: ReplayData):
+        from isreplay.multi import choose_policy
+        from isreplay.search import optimize_policy
+
+        if self.simple:
+            return optimize_policy(data, self.template, source=self.source, normalized=self.normalized,
+                                   theta_max=self.theta, floor=self.floor)
+        return choose_policy(data, self.template, method=self.method, maximize=self.source, weights=self.weights,
+                             beta=self.beta, bounds=self.bounds, normalized=self.normalized, theta_max=self.theta,
+                             floor=self.floor)
+
+    def __call__(self, data: ReplayData):
+        """For :func:`isreplay.learn.learn`: ``(policy, estimate, Σw̃², converged)``."""
+        r = self.run(data)
+        srcs = r.estimate.sources
+        if self.method == "single":
+            est = srcs[self.sources[self.source]].value
+        else:
+            w = np.asarray(self.weights, float)
+            est = float(sum(wi * srcs[n].value for wi, n in zip(w / w.sum(), self.sources)))
+        ssq = next(iter(srcs.values())).sum_sq_weights
+        return r.policy, est, ssq, r.converged
+
+
+def _first_unconstrained(info: StoreInfo, bounds) -> str:
+    free = [s for s in info.sources if s not in {b.source for b in bounds}]
+    if len(free) != 1:
+        raise StoreError(f"the store has several sources ({', '.join(info.sources)}): choose one with --maximize")
+    return free[0]
 
 
 def _source_index(info: StoreInfo, name: str | None) -> int:
@@ -263,6 +338,11 @@ def learn_in_env(
     external_memory: int | None = None,
     out: str | Path | None = None,
     progress=None,
+    floor: float | None = None,
+    constraints: Sequence[str] = (),
+    method: str | None = None,
+    weights: Sequence[float] | None = None,
+    beta: Sequence[float] | None = None,
 ):
     """The live loop: optimise on the store, run one trial, append, repeat (``isreplay learn``)."""
     from isreplay.learn import learn, reinforce
@@ -280,13 +360,17 @@ def learn_in_env(
             raise PolicyError("--init must be a policy of the searched class and shape")
     elif explore == "random" or policy_class == "fsc":
         init_policy = sampler(np.random.default_rng(seed))
-    source = _source_index(s.info, maximize)
+    chooser = make_chooser(s.info, template, maximize=maximize, theta=theta, normalized=normalized, floor=floor,
+                           constraints=constraints, method=method, weights=weights, beta=beta)
+    source = chooser.source
     if learner == "reinforce":
+        if not chooser.simple:
+            raise PolicyError("--learner reinforce maximises one source; it takes no constraints or weights")
         result = reinforce(env, s, init_policy or template, n_trials, source=source, seed=seed, progress=progress)
     elif learner == "is":
         result = learn(env, s, template, n_trials, source=source, normalized=normalized, theta_max=theta, seed=seed,
                        explore=explore, init=init_policy, random_policy=sampler, until_stable=until_stable,
-                       progress=progress)
+                       progress=progress, choose=None if chooser.simple else chooser, floor=chooser.floor)
     else:
         raise PolicyError(f"unknown learner {learner!r} (is or reinforce)")
     if out is not None and result.best is not None:

@@ -226,11 +226,59 @@ ThetaOpt = Annotated[Optional[float], typer.Option("--theta", min=0.0, help="Con
 EstimatorOpt = Annotated[EstimatorName, typer.Option("--estimator", help="normalized (eq. 2.2) or unnormalized (eq. 2.1).")]
 
 
+class Method(str, Enum):
+    single = "single"
+    joint = "joint"
+    sum = "sum"
+    mixture = "mixture"
+
+
+ConstraintOpt = Annotated[
+    Optional[list[str]],
+    typer.Option("--constraint", help="Bound on a source's estimate, 'SOURCE>=VALUE' or 'SOURCE<=VALUE' (repeatable, in priority order; thesis §4.3)."),
+]
+MethodOpt = Annotated[
+    Optional[Method],
+    typer.Option("--method", help="single source, joint maximisation (fig 4.1), weighted sum, or mixture of individual optima (fig 4.3)."),
+]
+JointOpt = Annotated[bool, typer.Option("--joint", help="Joint maximisation (thesis §4.2); same as --method joint.")]
+WeightsOpt = Annotated[Optional[str], typer.Option("--weights", help="Source weights w1,w2,... (α = β for --joint).")]
+AlphaOpt = Annotated[Optional[str], typer.Option("--alpha", help="Joint maximisation: starting-mixture weights α (comma-separated).")]
+BetaOpt = Annotated[Optional[str], typer.Option("--beta", help="Joint maximisation: climbing weights β (comma-separated; default α).")]
+FloorOpt = Annotated[Optional[float], typer.Option("--floor", min=0.0, max=0.5, help="Smallest probability search may use (default 1e-3).")]
+
+
+def _floats(text: str | None, name: str) -> list[float] | None:
+    if text is None:
+        return None
+    try:
+        return [float(v) for v in text.split(",")]
+    except ValueError:
+        raise typer.BadParameter(f"must be comma-separated numbers, got {text!r}", param_hint=name) from None
+
+
+def _method_args(method, joint, weights, alpha, beta):
+    if joint:
+        if method not in (None, Method.joint):
+            raise typer.BadParameter("--joint conflicts with --method", param_hint="--joint")
+        method = Method.joint
+    w = _floats(weights, "--weights")
+    a = _floats(alpha, "--alpha")
+    if w is not None and a is not None:
+        raise typer.BadParameter("give --weights or --alpha, not both", param_hint="--alpha")
+    return (None if method is None else method.value), (a if a is not None else w), _floats(beta, "--beta")
+
+
 def _print_search(d: dict, source: str | None) -> None:
-    typer.echo(f"estimated optimum after {d['n_iterations']} iterations ({'converged' if d['converged'] else 'NOT converged: ' + d['message']}), start: {d['start']}")
+    if "method" in d:
+        typer.echo(f"{d['method']} maximisation ({d['phase']}): {d['message'] or 'done'}")
+    else:
+        typer.echo(f"estimated optimum after {d['n_iterations']} iterations ({'converged' if d['converged'] else 'NOT converged: ' + d['message']}), start: {d['start']}")
     for name, s in d["sources"].items():
         mark = " *" if source in (None, name) else ""
         typer.echo(f"  {name}: {_fmt(s['value'])} ± {_fmt(s['stderr'])}   ESS {_fmt(s['ess'])}   Σw̃² {_fmt(s['sum_sq_weights'])}{mark}")
+    for c in d.get("constraints", []):
+        typer.echo(f"  constraint {c['constraint']}: estimate {_fmt(c['estimate'])}, margin {_fmt(c['margin'])} ({'met' if c['met'] else 'NOT met'})")
 
 
 @app.command()
@@ -243,15 +291,26 @@ def optimize(
     maximize: MaximizeOpt = None,
     theta: ThetaOpt = None,
     estimator: EstimatorOpt = EstimatorName.normalized,
+    constraint: ConstraintOpt = None,
+    method: MethodOpt = None,
+    joint: JointOpt = False,
+    weights: WeightsOpt = None,
+    alpha: AlphaOpt = None,
+    beta: BetaOpt = None,
+    floor: FloorOpt = None,
     as_json: JsonFlag = False,
 ) -> None:
-    """Find the policy of a class that maximises the estimate (greedy search, thesis §2.6)."""
+    """Find the policy of a class that maximises the estimate (greedy search, thesis §2.6; ch. 4 with several sources)."""
     from isreplay.api import optimize_store
 
+    m, w, b = _method_args(method, joint, weights, alpha, beta)
     result = optimize_store(store, policy_class.value, memory_states=memory_states, features=features, maximize=maximize,
-                            theta=theta, normalized=estimator is EstimatorName.normalized, out=out)
+                            theta=theta, normalized=estimator is EstimatorName.normalized, out=out, floor=floor,
+                            constraints=constraint or (), method=m, weights=w, beta=b)
     d = result.to_dict()
     d["out"] = str(out)
+    if d.get("feasible") is False:
+        typer.echo("warning: infeasible: no policy found meets every constraint; the margins shown are the best found", err=True)
     if as_json:
         _print_json(d)
         return
@@ -278,12 +337,20 @@ def learn(
     until_stable: Annotated[bool, typer.Option("--until-stable", help="Stop early by the rule of thesis §5.2.3 (20 stable trials).")] = False,
     env_kwargs: EnvKwargs = None,
     external_memory: ExternalMemoryOpt = None,
+    constraint: ConstraintOpt = None,
+    method: MethodOpt = None,
+    joint: JointOpt = False,
+    weights: WeightsOpt = None,
+    alpha: AlphaOpt = None,
+    beta: BetaOpt = None,
+    floor: FloorOpt = None,
     as_json: JsonFlag = False,
 ) -> None:
     """The live loop: optimise on the store, run one trial, append it, repeat."""
     from isreplay.api import learn_in_env
 
     show = not as_json and sys.stderr.isatty()
+    m, w, b = _method_args(method, joint, weights, alpha, beta)
 
     def progress(it) -> None:
         if show or not as_json:
@@ -296,6 +363,7 @@ def learn(
             theta=theta, normalized=estimator is EstimatorName.normalized, seed=seed, explore=explore.value,
             init=init, learner=learner.value, until_stable=20 if until_stable else None,
             env_kwargs=_parse_env_kwargs(env_kwargs), external_memory=external_memory, out=out, progress=progress,
+            floor=floor, constraints=constraint or (), method=m, weights=w, beta=b,
         )
     except KeyboardInterrupt:
         typer.echo(f"isreplay: interrupted; every finished trial is in {store}; run the same command to continue", err=True)

@@ -24,7 +24,7 @@ import numpy as np
 from isreplay.data import Trial, TrialBatch
 from isreplay.errors import IsReplayError
 from isreplay.estimators import ReplayData, behaviour_log_likelihoods, logsumexp_rows
-from isreplay.policies import Policy
+from isreplay.policies import DEFAULT_FLOOR, Policy
 from isreplay.search import ConvergenceWarning, optimize_policy, sampled_value
 from isreplay.simulate import run_trial
 from isreplay.store import Store, policy_id_for
@@ -183,6 +183,7 @@ def learn(
     until_stable: int | None = None,
     progress: Callable[[Iteration], None] | None = None,
     choose: Callable[[ReplayData], tuple[Policy, float | None, float | None, bool]] | None = None,
+    floor: float = DEFAULT_FLOOR,
 ) -> LearnResult:
     """Run the importance-sampling learning loop until ``store`` holds ``n_trials`` trials.
 
@@ -223,7 +224,7 @@ def learn(
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ConvergenceWarning)
                 res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max,
-                                      sampled_values=values)
+                                      sampled_values=values, floor=floor)
             policy, conv = res.policy, res.converged
             s = res.estimate.sources[d.batch.sources[source]]
             est, ssq = s.value, s.sum_sq_weights
@@ -252,7 +253,7 @@ def learn(
             return result
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
-            res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max)
+            res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max, floor=floor)
         result.best = res.policy
         result.best_estimate = res.estimate.sources[d.batch.sources[source]].value
     return result

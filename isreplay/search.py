@@ -147,10 +147,10 @@ def conjugate_gradient_ascent(
             if float(cand @ u) > 0:
                 d = cand / np.linalg.norm(cand)
         alpha, x_new, f_new = _line_search(value, x, f, d, c, step, scale, line_search_tol)
-        if f_new <= f + ftol * (1 + abs(f)) and d is not u:
+        if f_new <= f + ftol * abs(f) and d is not u:
             alpha, x_new, f_new = _line_search(value, x, f, u, c, step, scale, line_search_tol)
             d = u
-        if f_new <= f + ftol * (1 + abs(f)):
+        if f_new <= f + ftol * abs(f):
             message, converged = "no further improvement along the projected gradient", True
             break
         step = max(alpha, 1e-6 * scale)

@@ -1,0 +1,488 @@
+"""Multiple objectives (thesis chapter 4): bounded maximisation, joint maximisation, baselines.
+
+Every reward source has its own estimate from one shared set of importance weights,
+so a policy's whole return vector and its gradients come from one pass
+(:func:`isreplay.estimators.estimate_value_and_grad`).
+
+* **Bounded maximisation** (§4.3): maximise one source (or jointly several) only
+  where the constrained sources' estimates meet their bounds; when no sampled policy
+  meets them, first maximise the first constrained source whose constraint no sampled
+  policy meets together with all earlier ones, subject to the earlier ones.
+* **Joint maximisation** (§4.2, fig 4.1): optimise each source alone, form the
+  α-mixture of those optima, then climb along Δ = Σ βᵢ Δ̄ᵢ, where Δ̄ᵢ is the unit
+  vector with the largest dot product with source i's gradient among those with a
+  non-negative dot product with every source's gradient (found by searching the
+  combinations of active constraints), halving the step when a move would lower any
+  source. Only directions and signs of dot products are used, so the result does not
+  change when a source's rewards are multiplied by a positive constant.
+* **Baselines** (fig 4.3): weighted-sum maximisation and the α-mixture of the
+  individually optimal policies.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import re
+import warnings
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from isreplay.errors import EstimationError, PolicyError
+from isreplay.estimators import Estimate, MixtureEstimator, ReplayData, estimate_value_and_grad
+from isreplay.policies import MixturePolicy, Policy
+from isreplay.policies.base import DEFAULT_FLOOR
+from isreplay.search import (
+    ConvergenceWarning,
+    _box_mask,
+    _project_direction,
+    _update_active,
+    conjugate_gradient_ascent,
+    sampled_starts,
+)
+
+_CONSTRAINT = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(>=|<=)\s*([-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?)\s*$")
+
+
+# --------------------------------------------------------------------------- constraints
+@dataclass(frozen=True)
+class Bound:
+    """A constraint on one source's estimated return: ``source >= value`` or ``source <= value``."""
+
+    source: str
+    op: str
+    value: float
+
+    @classmethod
+    def parse(cls, text: str) -> "Bound":
+        m = _CONSTRAINT.match(text)
+        if not m:
+            raise PolicyError(f"constraint {text!r} must look like 'SOURCE>=VALUE' or 'SOURCE<=VALUE'")
+        return cls(m.group(1), m.group(2), float(m.group(3)))
+
+    def margin(self, value: float) -> float:
+        """Positive when met: value − bound for ``>=``, bound − value for ``<=``."""
+        return value - self.value if self.op == ">=" else self.value - value
+
+    @property
+    def sign(self) -> float:
+        """+1 when meeting the bound means raising the source, −1 when lowering it."""
+        return 1.0 if self.op == ">=" else -1.0
+
+    def __str__(self) -> str:
+        return f"{self.source}{self.op}{self.value:g}"
+
+
+def _index(sources: Sequence[str], name: str) -> int:
+    if name not in sources:
+        raise EstimationError(f"unknown source {name!r} (sources: {', '.join(sources)})")
+    return list(sources).index(name)
+
+
+# --------------------------------------------------------------------------- objective
+@dataclass
+class VectorObjective:
+    """θ ↦ estimated returns of every source for ``template.with_params(θ)`` and their gradients.
+
+    ``bounds`` turn points that miss any bound into −inf (thesis §4.3.1); ``theta_max``
+    does the same for Σ w̃² > θ (controlled search, §3.3).
+    """
+
+    data: ReplayData
+    template: Policy
+    normalized: bool = True
+    bounds: Sequence[Bound] = ()
+    theta_max: float | None = None
+
+    def values(self, theta: np.ndarray):
+        try:
+            pol = self.template.with_params(theta)
+        except PolicyError:
+            return None
+        vg = estimate_value_and_grad(pol, self.data, self.normalized)
+        if not np.all(np.isfinite(vg.values)):
+            return None
+        return vg
+
+    def feasible(self, vg) -> bool:
+        if vg is None:
+            return False
+        if self.theta_max is not None and vg.sum_sq > self.theta_max:
+            return False
+        srcs = self.data.batch.sources
+        return all(b.margin(vg.values[_index(srcs, b.source)]) >= 0 for b in self.bounds)
+
+    def scalar(self, weights: np.ndarray):
+        """A function for :func:`conjugate_gradient_ascent`: weights · R(θ), −inf if infeasible."""
+
+        def fun(theta: np.ndarray, need_grad: bool = True):
+            vg = self.values(theta)
+            if not self.feasible(vg):
+                return -math.inf, None
+            return float(weights @ vg.values), weights @ vg.grads
+
+        return fun
+
+
+def _all_values(policy: Policy, data: ReplayData, normalized: bool) -> tuple[np.ndarray, float]:
+    sums = MixtureEstimator(normalized).weight_sums(policy, data)
+    if sums.degenerate:
+        return np.full(len(data.batch.sources), np.nan), float("nan")
+    v = sums.normalized() if normalized else sums.unnormalized()
+    return v, float(sums.sum_sq_normalized())
+
+
+# --------------------------------------------------------------------------- results
+@dataclass(frozen=True)
+class MultiResult:
+    """A chosen policy with its estimate, how it was found, and the state of every bound."""
+
+    policy: Policy
+    estimate: Estimate
+    method: str
+    bounds: tuple[Bound, ...] = ()
+    phase: str = "maximise"
+    converged: bool = True
+    message: str = ""
+    details: dict = field(default_factory=dict)
+
+    @property
+    def margins(self) -> dict[str, float]:
+        return {str(b): b.margin(self.estimate.sources[b.source].value) for b in self.bounds}
+
+    @property
+    def feasible(self) -> bool:
+        return all(m >= -1e-9 for m in self.margins.values())
+
+    def to_dict(self) -> dict:
+        d = self.estimate.to_dict()
+        d.update(
+            method=self.method,
+            phase=self.phase,
+            converged=self.converged,
+            message=self.message,
+            feasible=self.feasible,
+            constraints=[
+                {"constraint": str(b), "estimate": self.estimate.sources[b.source].value,
+                 "margin": self.margins[str(b)], "met": self.margins[str(b)] >= -1e-9}
+                for b in self.bounds
+            ],
+            policy=self.policy.to_spec(),
+            **self.details,
+        )
+        return d
+
+
+# --------------------------------------------------------------------------- single-source with bounds
+def bounded_maximize(
+    data: ReplayData,
+    template: Policy,
+    weights: np.ndarray,
+    bounds: Sequence[Bound] = (),
+    *,
+    normalized: bool = True,
+    theta_max: float | None = None,
+    floor: float = DEFAULT_FLOOR,
+    max_iter: int = 100,
+    label: str = "maximise",
+) -> MultiResult:
+    """Maximise ``weights · R`` subject to ``bounds`` (thesis §4.3.1).
+
+    If no sampled policy of the class meets every bound, the bounds are taken in the
+    order given: with i the first bound that no sampled policy meets together with all
+    earlier ones, source i is pushed towards its bound (maximised for ``>=``, minimised
+    for ``<=``) subject to the earlier bounds, and the result says so (``phase``).
+    """
+    sources = data.batch.sources
+    bounds = tuple(bounds)
+    cands = sampled_starts(data, template)
+    vals = {j: _all_values(data.policies[j], data, normalized) for j in cands}
+    vals = {j: v for j, v in vals.items() if np.all(np.isfinite(v[0])) and (theta_max is None or v[1] <= theta_max)}
+
+    def meets(v: np.ndarray, upto: int) -> bool:
+        return all(b.margin(v[_index(sources, b.source)]) >= 0 for b in bounds[:upto])
+
+    target_w, active, phase = np.asarray(weights, float), bounds, label
+    feasible_starts = [j for j, (v, _) in vals.items() if meets(v, len(bounds))]
+    if bounds and not feasible_starts:
+        i = next(i for i in range(len(bounds)) if not any(meets(v, i + 1) for v, _ in vals.values())) if vals else 0
+        b = bounds[i]
+        target_w = np.zeros(len(sources))
+        target_w[_index(sources, b.source)] = b.sign
+        active = bounds[:i]
+        phase = f"seek feasibility: pushing {b} subject to {', '.join(map(str, active)) or 'nothing'}"
+        feasible_starts = [j for j, (v, _) in vals.items() if meets(v, i)]
+    obj = VectorObjective(data, template, normalized, active, theta_max)
+    if feasible_starts:
+        j = max(feasible_starts, key=lambda k: float(target_w @ vals[k][0]))
+        x0 = data.policies[j].params
+    else:
+        x0 = template.params
+    constraints = template.constraints(floor)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ConvergenceWarning)
+        res = conjugate_gradient_ascent(obj.scalar(target_w), constraints.project(x0), constraints, max_iter=max_iter)
+    for w in caught:
+        warnings.warn(w.message, w.category, stacklevel=2)
+    best = template.with_params(res.theta)
+    est = MixtureEstimator(normalized).estimate(best, data)
+    out = MultiResult(best, est, "bounded" if bounds else "single", bounds, phase, res.converged, res.message)
+    if bounds and not out.feasible:
+        out = MultiResult(best, est, out.method, bounds, phase, res.converged,
+                          "infeasible: no policy found meets every constraint; margins show the best found")
+    return out
+
+
+# --------------------------------------------------------------------------- joint maximisation
+def constrained_unit_direction(i: int, grads: np.ndarray, tol: float = 1e-12) -> np.ndarray | None:
+    """Δ̄ᵢ: the unit vector maximising v·Δᵢ subject to v·Δⱼ ≥ 0 for every j (fig 4.1 step 4).
+
+    Searches the combinations of active constraints: for each subset S of the other
+    gradients, v ∝ Δᵢ − Σ_{j∈S} λⱼ Δⱼ with v·Δⱼ = 0 on S (least squares); a candidate
+    is valid when λ ≥ 0 (KKT) and every other constraint holds. Returns ``None`` when no
+    direction with positive gain on source i exists.
+    """
+    gi = grads[i]
+    others = [j for j in range(len(grads)) if j != i]
+    best, best_val = None, tol
+    for r in range(len(others) + 1):
+        for subset in itertools.combinations(others, r):
+            if subset:
+                G = grads[list(subset)]  # [s, d]
+                gram = G @ G.T
+                try:
+                    lam = np.linalg.lstsq(gram, G @ gi, rcond=None)[0]
+                except np.linalg.LinAlgError:
+                    continue
+                if np.any(lam > 1e-12):  # v ∝ gᵢ + μ G with multipliers μ = −λ ≥ 0
+                    continue
+                v = gi - lam @ G
+            else:
+                v = gi.copy()
+            norm = np.linalg.norm(v)
+            if norm <= tol:
+                continue
+            v = v / norm
+            if np.all(grads @ v >= -1e-10 * np.linalg.norm(grads, axis=1)) and v @ gi > best_val:
+                best, best_val = v, float(v @ gi)
+        if best is not None:
+            return best  # the smallest active set that works is optimal (KKT)
+    return best
+
+
+def min_norm_direction(grads: np.ndarray) -> np.ndarray:
+    """The minimum-norm point of the gradients' convex hull (Désidéri's MGDA): a direction
+    with a non-negative dot product with every gradient (zero at a Pareto-stationary point)."""
+    m = len(grads)
+    best, best_norm = None, math.inf
+    for r in range(1, m + 1):
+        for subset in itertools.combinations(range(m), r):
+            G = grads[list(subset)]
+            # min |Σ c G|² s.t. Σ c = 1 on the affine hull, then check c ≥ 0
+            K = np.block([[G @ G.T, np.ones((r, 1))], [np.ones((1, r)), np.zeros((1, 1))]])
+            rhs = np.concatenate([np.zeros(r), [1.0]])
+            try:
+                sol = np.linalg.lstsq(K, rhs, rcond=None)[0]
+            except np.linalg.LinAlgError:
+                continue
+            c = sol[:r]
+            if np.any(c < -1e-12):
+                continue
+            v = c @ G
+            n = float(np.linalg.norm(v))
+            if n < best_norm:
+                best, best_norm = v, n
+    return best if best is not None else np.zeros(grads.shape[1])
+
+
+def joint_maximize(
+    data: ReplayData,
+    template: Policy,
+    alpha: Sequence[float],
+    beta: Sequence[float] | None = None,
+    bounds: Sequence[Bound] = (),
+    *,
+    normalized: bool = True,
+    theta_max: float | None = None,
+    floor: float = DEFAULT_FLOOR,
+    eta: float = 0.5,
+    eta_min: float = 1e-4,
+    max_steps: int = 500,
+) -> MultiResult:
+    """The joint maximisation search of thesis fig 4.1 (α-mixture start, β-weighted climb)."""
+    sources = data.batch.sources
+    k = len(sources)
+    alpha = np.asarray(alpha, float)
+    beta = alpha if beta is None else np.asarray(beta, float)
+    for name, w in (("alpha", alpha), ("beta", beta)):
+        if w.shape != (k,) or np.any(w < 0) or not np.isclose(w.sum(), 1.0):
+            raise PolicyError(f"{name} must be {k} non-negative weights summing to 1, got {w.tolist()}")
+    # step 1: each source alone (under the bounds, if any)
+    optima = []
+    for i in range(k):
+        e = np.zeros(k)
+        e[i] = 1.0
+        optima.append(bounded_maximize(data, template, e, bounds, normalized=normalized, theta_max=theta_max, floor=floor).policy)
+    # step 2: the α-mixture
+    mix = MixturePolicy(optima, alpha)
+    obj = VectorObjective(data, mix, normalized, tuple(bounds), theta_max)
+    c = mix.constraints(floor)
+    box = _box_mask(c)
+    phi = c.project(mix.params)
+    vg = obj.values(phi)
+    if vg is None:
+        raise EstimationError("the mixture of the individual optima has no estimate (every weight is zero)")
+    steps, message = 0, "step size fell below its minimum"
+    start_values = vg.values.copy()
+    while steps < max_steps:
+        # step 3: gradients, projected on one common subspace of feasible directions:
+        # sum-to-one always; a reached floor starts active only if every source pushes
+        # against it, and becomes active when the combined direction would cross it
+        at_low, at_high = phi <= c.low + 1e-12, box & (phi >= c.high - 1e-12)
+        active = np.logical_and.reduce([_update_active(phi, g, c, box) for g in vg.grads])
+        while True:
+            grads = np.stack([_project_direction(g, active, c, box) for g in vg.grads])
+            # step 4-5: the constrained unit directions Δ̄ᵢ
+            dirs = [constrained_unit_direction(i, grads) for i in range(k)]
+            if any(d is None for d, b in zip(dirs, beta) if b > 0):
+                delta = None
+                break
+            delta = sum(b * d for b, d in zip(beta, dirs) if d is not None)
+            outward = np.where(at_low, -delta, np.where(at_high, delta, 0.0))
+            crossing = ~active & (outward > 1e-12)
+            if not crossing.any():
+                break
+            active[np.flatnonzero(crossing)[np.argmax(outward[crossing])]] = True
+        if delta is None:
+            message = "no direction improves every source (local joint optimum)"
+            break
+        norm = float(np.linalg.norm(delta))
+        if norm < 1e-12:  # step 6
+            message = "the combined direction is zero"
+            break
+        delta /= norm  # step 7
+        moved = False
+        while eta >= eta_min:  # steps 8-10
+            cand = c.project(phi + eta * delta)
+            cvg = obj.values(cand)
+            tol = 1e-12 * np.abs(vg.values)  # relative: invariant to rescaling a source
+            if obj.feasible(cvg) and np.all(cvg.values >= vg.values - tol) and np.any(cvg.values > vg.values + tol):
+                phi, vg, moved = cand, cvg, True
+                break
+            eta /= 2
+        if not moved:
+            break
+        steps += 1
+    best = mix.with_params(phi)
+    est = MixtureEstimator(normalized).estimate(best, data)
+    details = {"alpha": alpha.tolist(), "beta": beta.tolist(), "climb_steps": steps,
+               "start_values": dict(zip(sources, map(float, start_values)))}
+    return MultiResult(best, est, "joint", tuple(bounds), "maximise", True, message, details)
+
+
+def mixture_of_optima(
+    data: ReplayData, template: Policy, alpha: Sequence[float], bounds: Sequence[Bound] = (), *,
+    normalized: bool = True, theta_max: float | None = None, floor: float = DEFAULT_FLOOR,
+) -> MultiResult:
+    """Baseline of fig 4.3: the α-mixture of the individually optimal policies."""
+    k = len(data.batch.sources)
+    optima = []
+    for i in range(k):
+        e = np.zeros(k)
+        e[i] = 1.0
+        optima.append(bounded_maximize(data, template, e, bounds, normalized=normalized, theta_max=theta_max, floor=floor).policy)
+    mix = MixturePolicy(optima, np.asarray(alpha, float))
+    est = MixtureEstimator(normalized).estimate(mix, data)
+    return MultiResult(mix, est, "mixture", tuple(bounds), details={"alpha": list(map(float, alpha))})
+
+
+def weighted_sum_maximize(
+    data: ReplayData, template: Policy, weights: Sequence[float], bounds: Sequence[Bound] = (), **kw
+) -> MultiResult:
+    """Baseline of fig 4.3: maximise Σ wᵢ Rᵢ (sensitive to reward restructuring)."""
+    res = bounded_maximize(data, template, np.asarray(weights, float), bounds, label="maximise weighted sum", **kw)
+    return MultiResult(res.policy, res.estimate, "sum", res.bounds, res.phase, res.converged, res.message,
+                       {"weights": list(map(float, weights))})
+
+
+# --------------------------------------------------------------------------- one entry point
+METHODS = ("single", "joint", "sum", "mixture")
+
+
+def choose_policy(
+    data: ReplayData,
+    template: Policy,
+    *,
+    method: str = "single",
+    maximize: int = 0,
+    weights: Sequence[float] | None = None,
+    beta: Sequence[float] | None = None,
+    bounds: Sequence[Bound] = (),
+    normalized: bool = True,
+    theta_max: float | None = None,
+    floor: float = DEFAULT_FLOOR,
+) -> MultiResult:
+    """The policy chosen by one of the chapter-4 methods on the current estimates.
+
+    ``single``: maximise source ``maximize`` (bounded by ``bounds``); ``joint``: fig 4.1
+    with α = ``weights`` and β = ``beta`` (default α); ``sum``: maximise Σ wᵢ Rᵢ;
+    ``mixture``: the α-mixture of the individually optimal policies.
+    """
+    k = len(data.batch.sources)
+    kw = dict(normalized=normalized, theta_max=theta_max, floor=floor)
+    if method == "single":
+        e = np.zeros(k)
+        e[maximize] = 1.0
+        return bounded_maximize(data, template, e, bounds, **kw)
+    if weights is None:
+        raise PolicyError(f"method {method!r} needs weights over the {k} sources")
+    w = np.asarray(weights, float)
+    if w.shape != (k,) or np.any(w < 0) or w.sum() <= 0:
+        raise PolicyError(f"weights must be {k} non-negative numbers, got {list(weights)}")
+    if method == "sum":
+        return weighted_sum_maximize(data, template, w, bounds, **kw)
+    w = w / w.sum()
+    if method == "mixture":
+        return mixture_of_optima(data, template, w, bounds, **kw)
+    if method == "joint":
+        b = None if beta is None else np.asarray(beta, float) / np.sum(beta)
+        return joint_maximize(data, template, w, b, bounds, **kw)
+    raise PolicyError(f"unknown method {method!r} (choose from {', '.join(METHODS)})")
+
+
+# --------------------------------------------------------------------------- fronts
+def pareto_mask(points: np.ndarray) -> np.ndarray:
+    """True for the points no other point dominates (≥ on every source, > on one)."""
+    p = np.asarray(points, float)
+    keep = np.ones(len(p), dtype=bool)
+    for i in range(len(p)):
+        dominated = np.all(p >= p[i], axis=1) & np.any(p > p[i], axis=1)
+        keep[i] = not dominated.any()
+    return keep
+
+
+def hypervolume(points: np.ndarray, reference: np.ndarray) -> float:
+    """The volume dominated by ``points`` and bounded below by ``reference`` (maximisation).
+
+    Exact, by recursive slicing along the last objective (fine for the few points of a
+    frontier sweep). Points not above the reference on every source add nothing.
+    """
+    p = np.asarray(points, float)
+    r = np.asarray(reference, float)
+    p = p[np.all(p > r, axis=1)]
+    if len(p) == 0:
+        return 0.0
+    if p.shape[1] == 1:
+        return float(p[:, 0].max() - r[0])
+    p = p[pareto_mask(p)]
+    order = np.argsort(-p[:, -1])
+    p = p[order]
+    vol = 0.0
+    for i in range(len(p)):
+        top = p[i, -1]
+        bottom = p[i + 1, -1] if i + 1 < len(p) else r[-1]
+        if top > bottom:
+            vol += (top - bottom) * hypervolume(p[: i + 1, :-1], r[:-1])
+    return vol

@@ -1,0 +1,171 @@
+"""Multiple objectives (thesis ch. 4): bounded, joint and weighted-sum maximisation; fronts."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from isreplay.cli import main
+from isreplay.data import TrialBatch
+from isreplay.estimators import MixtureEstimator, ReplayData
+from isreplay.multi import (
+    Bound,
+    bounded_maximize,
+    constrained_unit_direction,
+    hypervolume,
+    joint_maximize,
+    min_norm_direction,
+    mixture_of_optima,
+    pareto_mask,
+    weighted_sum_maximize,
+)
+from isreplay.errors import PolicyError
+from isreplay.policies import TabularPolicy
+from isreplay.simulate import run_trials
+from isreplay.worlds import make_env
+
+SOURCES = ("source1", "source2")
+
+
+def _near(arm: int, eps: float) -> TabularPolicy:
+    p = np.full((7, 3), eps / 2)
+    p[0, arm] = 1 - eps
+    p[1:4, 2] = 1 - eps
+    return TabularPolicy(p / p.sum(axis=1, keepdims=True))
+
+
+@pytest.fixture(scope="module")
+def coop_data():
+    """Cooperate-world trials from noisy versions of each arm's policy and random ones."""
+    env = make_env("isreplay/Cooperate-v0")
+    rng = np.random.default_rng(0)
+    pols = [_near(a, e) for a in range(3) for e in (0.1, 0.3)] + [TabularPolicy(rng.dirichlet([1, 1, 1], size=7)) for _ in range(6)]
+    trials, idx = [], []
+    for j, p in enumerate(pols):
+        ts = run_trials(env, p, 8, seed=10 * j)
+        trials += ts
+        idx += [j] * len(ts)
+    return ReplayData(TrialBatch.from_trials(trials, 3, 7, SOURCES), pols, np.array(idx))
+
+
+def _rescaled(data: ReplayData, factor: float) -> ReplayData:
+    b = data.batch
+    scale = np.array([1.0, factor])
+    batch = TrialBatch(b.observations, b.actions, b.rewards * scale, b.offsets, b.n_actions, b.n_observations, b.sources)
+    return ReplayData(batch, data.policies, data.policy_index)
+
+
+def test_constrained_unit_direction_is_the_best_feasible_direction():
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        g = rng.normal(size=(3, 4))
+        for i in range(3):
+            v = constrained_unit_direction(i, g)
+            # brute force over many unit vectors
+            cand = rng.normal(size=(20000, 4))
+            cand /= np.linalg.norm(cand, axis=1, keepdims=True)
+            ok = np.all(cand @ g.T >= 0, axis=1)
+            if v is None:
+                assert not np.any(ok & (cand @ g[i] > 1e-3))
+                continue
+            assert np.all(g @ v >= -1e-9) and np.linalg.norm(v) == pytest.approx(1)
+            if ok.any():
+                assert v @ g[i] >= (cand[ok] @ g[i]).max() - 1e-9
+
+
+def test_min_norm_direction_has_non_negative_gain_on_every_gradient():
+    rng = np.random.default_rng(2)
+    for _ in range(30):
+        g = rng.normal(size=(3, 5))
+        d = min_norm_direction(g)
+        assert np.all(g @ d >= -1e-9)
+
+
+def test_reward_restructuring_leaves_joint_unchanged_and_changes_sum(coop_data):
+    """§4.2: multiplying one source's rewards by 3 changes no source's preferences."""
+    template = TabularPolicy.uniform(7, 3)
+    scaled = _rescaled(coop_data, 3.0)
+    a = joint_maximize(coop_data, template, [0.5, 0.5])
+    b = joint_maximize(scaled, template, [0.5, 0.5])
+    # identical up to the line search's tolerance (rounding decides ties in flat regions)
+    np.testing.assert_allclose(a.policy.params, b.policy.params, atol=1e-3)
+    sa = weighted_sum_maximize(coop_data, template, [0.5, 0.5])
+    sb = weighted_sum_maximize(scaled, template, [0.5, 0.5])
+    assert np.abs(sa.policy.params - sb.policy.params).max() > 0.1
+
+
+def test_joint_is_no_worse_than_its_starting_mixture(coop_data):
+    template = TabularPolicy.uniform(7, 3)
+    j = joint_maximize(coop_data, template, [0.5, 0.5])
+    start = j.details["start_values"]
+    for s in SOURCES:
+        assert j.estimate.sources[s].value >= start[s] - 1e-9
+    m = mixture_of_optima(coop_data, template, [0.5, 0.5])
+    for s in SOURCES:
+        assert m.estimate.sources[s].value == pytest.approx(start[s], rel=1e-9)
+
+
+def test_bounded_maximisation_meets_the_bound_and_beats_feasible_samples(coop_data):
+    template = TabularPolicy.uniform(7, 3)
+    bound = Bound.parse("source2>=12")
+    r = bounded_maximize(coop_data, template, np.array([1.0, 0.0]), [bound])
+    assert r.feasible and r.estimate.sources["source2"].value >= 12 - 1e-9
+    est = MixtureEstimator()
+    for p in coop_data.policies:
+        e = est.estimate(p, coop_data)
+        if e.sources["source2"].value >= 12:
+            assert r.estimate.sources["source1"].value >= e.sources["source1"].value - 1e-6
+
+
+def test_unmeetable_constraint_is_reported_infeasible_with_its_margin(coop_data, capsys, tmp_path):
+    template = TabularPolicy.uniform(7, 3)
+    r = bounded_maximize(coop_data, template, np.array([1.0, 0.0]), [Bound.parse("source2>=100")])
+    assert not r.feasible and "infeasible" in r.message
+    margin = r.margins["source2>=100"]
+    assert margin < 0 and margin == pytest.approx(r.estimate.sources["source2"].value - 100)
+    assert r.phase.startswith("seek feasibility")  # it pushed source2 as far as it could
+    assert r.estimate.sources["source2"].value >= max(
+        MixtureEstimator().estimate(p, coop_data).sources["source2"].value for p in coop_data.policies) - 1e-6
+
+
+def test_cli_constraints_and_joint(capsys, tmp_path):
+    store = tmp_path / "s"
+    pol = tmp_path / "u.json"
+    pol.write_text(json.dumps(TabularPolicy.uniform(7, 3).to_spec()))
+    with pytest.raises(SystemExit):
+        main(["simulate", "isreplay/Cooperate-v0", "--policy", str(pol), "--trials", "60", "--store", str(store), "--seed", "0"])
+    capsys.readouterr()
+    out = tmp_path / "o.json"
+    with pytest.raises(SystemExit) as exc:
+        main(["optimize", str(store), "--policy-class", "tabular", "--maximize", "source1", "--constraint", "source2>=1000",
+              "--out", str(out), "--json"])
+    cap = capsys.readouterr()
+    d = json.loads(cap.out)
+    assert exc.value.code == 0 and d["feasible"] is False and d["constraints"][0]["met"] is False
+    assert d["constraints"][0]["margin"] < 0 and "infeasible" in cap.err
+    with pytest.raises(SystemExit) as exc:
+        main(["optimize", str(store), "--policy-class", "tabular", "--joint", "--weights", "0.5,0.5", "--out", str(out), "--json"])
+    d = json.loads(capsys.readouterr().out)
+    assert exc.value.code == 0 and d["method"] == "joint" and json.loads(out.read_text())["class"] == "mixture"
+    for bad, code in ((["--constraint", "source2=>3"], 1), (["--weights", "a,b", "--joint"], 2), (["--method", "sum"], 1)):
+        with pytest.raises(SystemExit) as exc:
+            main(["optimize", str(store), "--policy-class", "tabular", "--out", str(out), *bad])
+        err = capsys.readouterr().err
+        assert exc.value.code == code and len(err.strip().splitlines()) == 1, err
+
+
+def test_pareto_mask_and_hypervolume():
+    pts = np.array([[1.0, 3.0], [2.0, 2.0], [1.0, 1.0], [3.0, 1.0]])
+    assert pareto_mask(pts).tolist() == [True, True, False, True]
+    assert hypervolume(pts, np.zeros(2)) == pytest.approx(6.0)
+    assert hypervolume(np.array([[2.0, 1.0, 1.0], [1.0, 2.0, 1.0]]), np.zeros(3)) == pytest.approx(3.0)
+    assert hypervolume(pts, np.array([5.0, 5.0])) == 0.0
+
+
+def test_bound_parsing():
+    assert Bound.parse("collisions>=-0.5") == Bound("collisions", ">=", -0.5)
+    assert Bound.parse(" goal <= 3e1 ").margin(20) == 10
+    with pytest.raises(PolicyError):
+        Bound.parse("goal > 3")
