@@ -438,3 +438,82 @@ def surface_from_store(
 
         plot_surface(result, out, source=source, points=behaviour_points(data, pol, axes))
     return result
+
+
+def frontier_from_store(
+    store: str | Path,
+    policy_class: str,
+    *,
+    sweep_constraint: str | None = None,
+    sweep_weights: int | None = None,
+    method: str = "joint",
+    maximize: str | None = None,
+    constraints: Sequence[str] = (),
+    memory_states: int | None = None,
+    features: str | None = None,
+    judge: str = "exact",
+    trials: int = 10_000,
+    seed: int | None = 0,
+    reference: Sequence[float] | None = None,
+    normalized: bool = True,
+    theta: float | None = None,
+    floor: float | None = None,
+    out: str | Path | None = None,
+    progress=None,
+):
+    """Sweep a constraint level (``'SOURCE>=lo:hi:n'``) or ``sweep_weights`` weight settings of a
+    two-source store, choose a policy at each on the store's estimates and judge it by
+    ``exact`` evaluation or ``evaluate`` (Monte Carlo, ``trials``)."""
+    from isreplay.frontier import parse_sweep, sweep
+    from isreplay.multi import Bound
+    from isreplay.policies import DEFAULT_FLOOR
+    from isreplay.worlds import finite_model, make_env
+
+    s = Store.open(store)
+    data = s.load()
+    if data.n_trials == 0:
+        raise StoreError(f"{store}: the store holds no trials")
+    if (sweep_constraint is None) == (sweep_weights is None):
+        raise PolicyError("give exactly one of --sweep-constraint or --sweep-weights")
+    template, _ = policy_template(policy_class, s.info, memory_states, features)
+    fixed = tuple(Bound.parse(c) for c in constraints)
+    srcs = s.info.sources
+    if sweep_constraint is not None:
+        source, op, levels = parse_sweep(sweep_constraint)
+        _source_index(s.info, source)
+        target = _source_index(s.info, maximize) if maximize else _source_index(s.info, _first_unconstrained(s.info, [Bound(source, op, 0.0)]))
+        settings = [{"method": "single", "maximize": target, "bounds": fixed + (Bound(source, op, float(v)),)} for v in levels]
+    else:
+        if len(srcs) != 2:
+            raise PolicyError("--sweep-weights needs a store with exactly two sources")
+        if sweep_weights < 2:
+            raise PolicyError("--sweep-weights needs at least 2 settings")
+        if method not in ("joint", "sum", "mixture"):
+            raise PolicyError("--method for a weight sweep is joint, sum or mixture")
+        settings = [{"method": method, "weights": [float(w), float(1 - w)], "bounds": fixed}
+                    for w in np.linspace(0, 1, sweep_weights)]
+    if not s.info.world_id:
+        raise StoreError(f"{store}: the store does not name its world, so its policies cannot be judged")
+    env = make_env(s.info.world_id, s.info.world_kwargs, external_memory=s.info.external_memory)
+    if judge == "exact":
+        model = finite_model(env)
+        from isreplay.exact import exact_returns
+
+        def judge_fn(pol):
+            return exact_returns(model, pol), None
+    elif judge == "evaluate":
+        from isreplay.evaluate import evaluate_policy
+
+        def judge_fn(pol):
+            r = evaluate_policy(env, pol, trials, seed=seed)["sources"]
+            return np.array([r[n]["value"] for n in srcs]), np.array([r[n]["stderr"] for n in srcs])
+    else:
+        raise PolicyError(f"unknown judge {judge!r} (exact or evaluate)")
+    front = sweep(data, template, settings, judge_fn, judge_name=judge if judge == "exact" else f"evaluate ({trials} trials)",
+                  reference=reference, progress=progress, normalized=normalized, theta_max=theta,
+                  floor=DEFAULT_FLOOR if floor is None else floor)
+    if out is not None:
+        from isreplay.plots import plot_frontier
+
+        plot_frontier(front, out, title=f"{s.info.world_id}: {sweep_constraint or f'{method} weight sweep'}")
+    return front

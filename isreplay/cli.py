@@ -433,6 +433,53 @@ def surface(
     typer.echo(f"wrote {out}")
 
 
+class Judge(str, Enum):
+    exact = "exact"
+    evaluate = "evaluate"
+
+
+@app.command()
+def frontier(
+    store: Annotated[Path, typer.Argument(help="Store directory (two or more reward sources).")],
+    policy_class: PolicyClassOpt,
+    out: Annotated[Path, typer.Option("--out", help="Where to write the frontier plot (PNG).")],
+    sweep_constraint: Annotated[Optional[str], typer.Option("--sweep-constraint", help="Sweep a bound, e.g. 'collisions>=-1.5:-0.25:6' (lo:hi:n).")] = None,
+    sweep_weights: Annotated[Optional[int], typer.Option("--sweep-weights", min=2, help="Sweep n source-1 weights from 0 to 1 (two sources).")] = None,
+    method: Annotated[Method, typer.Option("--method", help="For a weight sweep: joint, sum or mixture.")] = Method.joint,
+    maximize: MaximizeOpt = None,
+    constraint: ConstraintOpt = None,
+    memory_states: MemoryOpt = None,
+    features: FeaturesOpt = None,
+    judge: Annotated[Judge, typer.Option("--judge", help="exact (finite worlds) or evaluate (Monte Carlo).")] = Judge.exact,
+    trials: Annotated[int, typer.Option("--trials", min=2, help="Monte Carlo trials per point with --judge evaluate.")] = 10_000,
+    seed: Annotated[Optional[int], typer.Option("--seed", help="Seed of the Monte Carlo judge.")] = 0,
+    reference: Annotated[Optional[str], typer.Option("--reference", help="Hypervolume reference point r1,r2,... (default: 10% of each source's range below its worst judged value).")] = None,
+    theta: ThetaOpt = None,
+    floor: FloorOpt = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """The trade-off frontier: sweep a constraint or the weights, judge each policy, mark dominated points."""
+    from isreplay.api import frontier_from_store
+
+    front = frontier_from_store(
+        store, policy_class.value, sweep_constraint=sweep_constraint, sweep_weights=sweep_weights, method=method.value,
+        maximize=maximize, constraints=constraint or (), memory_states=memory_states, features=features, judge=judge.value,
+        trials=trials, seed=seed, reference=_floats(reference, "--reference"), theta=theta, floor=floor, out=out,
+    )
+    d = front.to_dict()
+    d["out"] = str(out)
+    if as_json:
+        _print_json(d)
+        return
+    srcs = d["sources"]
+    typer.echo(f"{'setting':<28} " + " ".join(f"{'est ' + s:>14} {'judged ' + s:>16}" for s in srcs) + "  dominated")
+    for p in d["points"]:
+        typer.echo(f"{p['label']:<28} " + " ".join(f"{p['estimate'][s]:>14.4g} {p['judged'][s]:>16.4g}" for s in srcs)
+                   + ("  yes" if p["dominated"] else ""))
+    typer.echo(f"hypervolume {d['hypervolume']:.6g} above reference point {d['reference_point']}")
+    typer.echo(f"wrote {out}")
+
+
 # --------------------------------------------------------------------------- entry point
 def main(argv: list[str] | None = None) -> None:
     """Console-script entry point: one-line errors, exit 1 for bad data, 2 for bad usage."""

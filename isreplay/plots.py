@@ -231,4 +231,44 @@ def plot_learning_curves(
     return _save(fig, path)
 
 
-__all__ = ["plot_learning_curves", "plot_surface"]
+def plot_frontier(front, path: str | Path, x: str | None = None, y: str | None = None, title: str = "") -> Path:
+    """A PNG of a trade-off frontier: judged returns of each swept policy, source x vs source y.
+
+    Non-dominated points are joined in order of x; dominated points are drawn as
+    crosses; the hypervolume and its reference point are given in the title; each point
+    is labelled with its setting (constraint level or weights), estimated value as a
+    faint marker beside it.
+    """
+    sources = list(front.sources)
+    if len(sources) < 2:
+        raise IsReplayError("a frontier plot needs two sources")
+    x = x or sources[0]
+    y = y or sources[1]
+    pts = front.points
+    fig = Figure(figsize=(6.4, 5.0), layout="constrained")
+    ax = fig.subplots()
+    jx = np.array([p.judged[x] for p in pts])
+    jy = np.array([p.judged[y] for p in pts])
+    ex = np.array([p.estimate[x] for p in pts])
+    ey = np.array([p.estimate[y] for p in pts])
+    dom = np.array([p.dominated for p in pts])
+    ax.scatter(ex, ey, s=18, color="0.7", label="estimated", zorder=1)
+    for a, b, c, d in zip(ex, ey, jx, jy):
+        ax.plot([a, c], [b, d], color="0.85", linewidth=0.8, zorder=0)
+    keep = np.flatnonzero(~dom)
+    order = keep[np.argsort(jx[keep])]
+    ax.plot(jx[order], jy[order], "o-", color="C0", label=f"judged ({front.judge}), non-dominated", zorder=3)
+    if dom.any():
+        ax.scatter(jx[dom], jy[dom], marker="x", s=50, color="C3", label="judged, dominated", zorder=3)
+    for p, a, b in zip(pts, jx, jy):
+        ax.annotate(p.label, (a, b), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    ax.set_xlabel(f"{x} (expected return)")
+    ax.set_ylabel(f"{y} (expected return)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize="small")
+    ref = ", ".join(f"{v:.3g}" for v in front.reference) if front.reference is not None else "?"
+    fig.suptitle((title + "\n" if title else "") + f"hypervolume {front.hypervolume:.4g} (reference point ({ref}))", fontsize=10)
+    return _save(fig, path)
+
+
+__all__ = ["plot_frontier", "plot_learning_curves", "plot_surface"]

@@ -169,3 +169,33 @@ def test_bound_parsing():
     assert Bound.parse(" goal <= 3e1 ").margin(20) == 10
     with pytest.raises(PolicyError):
         Bound.parse("goal > 3")
+
+
+def test_frontier_command_sweeps_judges_and_marks_dominated_points(capsys, tmp_path):
+    store = tmp_path / "s"
+    pol = tmp_path / "u.json"
+    pol.write_text(json.dumps(TabularPolicy.uniform(7, 3).to_spec()))
+    with pytest.raises(SystemExit):
+        main(["simulate", "isreplay/Cooperate-v0", "--policy", str(pol), "--trials", "80", "--store", str(store), "--seed", "1"])
+    capsys.readouterr()
+    png = tmp_path / "f.png"
+    with pytest.raises(SystemExit) as exc:
+        main(["frontier", str(store), "--policy-class", "tabular", "--sweep-weights", "3", "--method", "sum",
+              "--out", str(png), "--reference", "0,0", "--json"])
+    d = json.loads(capsys.readouterr().out)
+    assert exc.value.code == 0 and png.read_bytes()[:4] == b"\x89PNG"
+    assert len(d["points"]) == 3 and d["reference_point"] == [0.0, 0.0]
+    judged = np.array([[p["judged"][s] for s in SOURCES] for p in d["points"]])
+    # judged by exact evaluation of the written policies
+    from isreplay.exact import exact_returns
+    from isreplay.policies import policy_from_spec
+    from isreplay.worlds import finite_model
+
+    model = finite_model(make_env("isreplay/Cooperate-v0"))
+    for p, row in zip(d["points"], judged):
+        np.testing.assert_allclose(exact_returns(model, policy_from_spec(p["policy"])), row, rtol=1e-12)
+    assert [p["dominated"] for p in d["points"]] == (~pareto_mask(judged)).tolist()
+    assert d["hypervolume"] == pytest.approx(hypervolume(judged, np.zeros(2)))
+    with pytest.raises(SystemExit) as exc:
+        main(["frontier", str(store), "--policy-class", "tabular", "--sweep-constraint", "source2>=1", "--out", str(png)])
+    assert exc.value.code == 1 and "lo:hi:n" in capsys.readouterr().err
