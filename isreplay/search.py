@@ -99,9 +99,10 @@ def conjugate_gradient_ascent(
     constraints: Constraints,
     *,
     max_iter: int = 100,
-    ftol: float = 1e-9,
+    ftol: float = 1e-6,
     line_search_tol: float = 1e-4,
     initial_step: float = 0.05,
+    xtol: float = 1e-6,
 ) -> AscentResult:
     """Maximise ``fun`` over ``constraints`` (thesis §2.6).
 
@@ -154,7 +155,13 @@ def conjugate_gradient_ascent(
             message, converged = "no further improvement along the projected gradient", True
             break
         step = max(alpha, 1e-6 * scale)
+        moved = float(np.linalg.norm(x_new - x))
         x, f = x_new, f_new
+        if moved <= xtol * scale:
+            n_eval += 1
+            _, g = fun(x, True)
+            message, converged = "steps fell below the tolerance", True
+            break
         n_eval += 1
         f_chk, g = fun(x, True)
         d_prev, u_prev, prev_active = d, u, active
