@@ -232,7 +232,7 @@ def optimize_store(
     if data.n_trials == 0:
         raise StoreError(f"{store}: the store holds no trials")
     template, _ = policy_template(policy_class, s.info, memory_states, features)
-    choose = make_chooser(s.info, template, maximize=maximize, theta=theta, normalized=normalized,
+    choose = PolicyChooser(s.info, template, maximize=maximize, theta=theta, normalized=normalized,
                           floor=DEFAULT_FLOOR if floor is None else floor, constraints=constraints,
                           method=method, weights=weights, beta=beta)
     result = choose.run(data)
@@ -243,7 +243,7 @@ def optimize_store(
     return result
 
 
-class make_chooser:
+class PolicyChooser:
     """The next-policy rule of ``optimize`` and ``learn``: one source, bounded, or several."""
 
     def __init__(self, info: StoreInfo, template: Policy, *, maximize=None, theta=None, normalized=True,
@@ -301,6 +301,9 @@ class make_chooser:
         return r.policy, est, ssq, r.converged
 
 
+make_chooser = PolicyChooser  # transitional name used by benchmark scripts
+
+
 def _first_unconstrained(info: StoreInfo, bounds) -> str:
     free = [s for s in info.sources if s not in {b.source for b in bounds}]
     if len(free) != 1:
@@ -343,6 +346,7 @@ def learn_in_env(
     method: str | None = None,
     weights: Sequence[float] | None = None,
     beta: Sequence[float] | None = None,
+    reinforce_options: dict | None = None,
 ):
     """The live loop: optimise on the store, run one trial, append, repeat (``isreplay learn``)."""
     from isreplay.learn import learn, reinforce
@@ -360,13 +364,14 @@ def learn_in_env(
             raise PolicyError("--init must be a policy of the searched class and shape")
     elif explore == "random" or policy_class == "fsc":
         init_policy = sampler(np.random.default_rng(seed))
-    chooser = make_chooser(s.info, template, maximize=maximize, theta=theta, normalized=normalized, floor=floor,
+    chooser = PolicyChooser(s.info, template, maximize=maximize, theta=theta, normalized=normalized, floor=floor,
                            constraints=constraints, method=method, weights=weights, beta=beta)
     source = chooser.source
     if learner == "reinforce":
         if not chooser.simple:
             raise PolicyError("--learner reinforce maximises one source; it takes no constraints or weights")
-        result = reinforce(env, s, init_policy or template, n_trials, source=source, seed=seed, progress=progress)
+        result = reinforce(env, s, init_policy or template, n_trials, source=source, seed=seed, progress=progress,
+                           **(reinforce_options or {}))
     elif learner == "is":
         result = learn(env, s, template, n_trials, source=source, normalized=normalized, theta_max=theta, seed=seed,
                        explore=explore, init=init_policy, random_policy=sampler, until_stable=until_stable,

@@ -344,6 +344,10 @@ def learn(
     alpha: AlphaOpt = None,
     beta: BetaOpt = None,
     floor: FloorOpt = None,
+    step_size: Annotated[float, typer.Option("--step-size", min=0.0, help="REINFORCE: initial step size α₀.")] = 0.01,
+    step_decay: Annotated[float, typer.Option("--step-decay", min=0.0, help="REINFORCE: α_t = α₀ / (1 + decay·t).")] = 0.0,
+    baseline: Annotated[Optional[float], typer.Option("--baseline", min=0.0, max=1.0, help="REINFORCE: decay of the moving-average return baseline (omit with --no-baseline).")] = 0.9,
+    no_baseline: Annotated[bool, typer.Option("--no-baseline", help="REINFORCE without a baseline.")] = False,
     as_json: JsonFlag = False,
 ) -> None:
     """The live loop: optimise on the store, run one trial, append it, repeat."""
@@ -364,6 +368,7 @@ def learn(
             init=init, learner=learner.value, until_stable=20 if until_stable else None,
             env_kwargs=_parse_env_kwargs(env_kwargs), external_memory=external_memory, out=out, progress=progress,
             floor=floor, constraints=constraint or (), method=m, weights=w, beta=b,
+            reinforce_options={"step_size": step_size, "step_decay": step_decay, "baseline": None if no_baseline else baseline},
         )
     except KeyboardInterrupt:
         typer.echo(f"isreplay: interrupted; every finished trial is in {store}; run the same command to continue", err=True)
