@@ -274,6 +274,13 @@ class PolicyChooser:
         self.sources = info.sources
 
     @property
+    def driving_sources(self) -> list[int]:
+        """Sources whose estimates decide the choice (for flat-estimate exploration)."""
+        if self.method == "single":
+            return [self.source]
+        return [i for i, w in enumerate(self.weights) if w > 0]
+
+    @property
     def simple(self) -> bool:
         return self.method == "single" and not self.bounds
 
@@ -375,7 +382,8 @@ def learn_in_env(
     elif learner == "is":
         result = learn(env, s, template, n_trials, source=source, normalized=normalized, theta_max=theta, seed=seed,
                        explore=explore, init=init_policy, random_policy=sampler, until_stable=until_stable,
-                       progress=progress, choose=None if chooser.simple else chooser, floor=chooser.floor)
+                       progress=progress, choose=None if chooser.simple else chooser, floor=chooser.floor,
+                       flat_sources=chooser.driving_sources)
     else:
         raise PolicyError(f"unknown learner {learner!r} (is or reinforce)")
     if out is not None and result.best is not None:

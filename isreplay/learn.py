@@ -91,6 +91,11 @@ class IncrementalReplay:
         return data
 
 
+def _flat(data: ReplayData, sources: list[int]) -> bool:
+    r = data.batch.returns[:, sources]
+    return bool(len(r) and np.all(r == r[0]))
+
+
 def _concat(a: TrialBatch, b: TrialBatch) -> TrialBatch:
     offsets = np.concatenate([a.offsets, b.offsets[1:] + a.offsets[-1]])
     return TrialBatch(
@@ -184,6 +189,7 @@ def learn(
     progress: Callable[[Iteration], None] | None = None,
     choose: Callable[[ReplayData], tuple[Policy, float | None, float | None, bool]] | None = None,
     floor: float = DEFAULT_FLOOR,
+    flat_sources: list[int] | None = None,
 ) -> LearnResult:
     """Run the importance-sampling learning loop until ``store`` holds ``n_trials`` trials.
 
@@ -197,6 +203,9 @@ def learn(
         (the thesis used 20; see :func:`is_stable`).
       choose: replaces the single-source search: ``choose(data)`` returns
         ``(policy, estimate, Σ w̃², converged)`` (multiple objectives, thesis ch. 4).
+      flat_sources: the sources whose estimates drive the choice (default ``[source]``);
+        while every stored return of all of them is equal, the estimate is flat and
+        carries no direction, so a policy is drawn with ``random_policy`` instead.
     """
     data = store.load()
     inc = IncrementalReplay(data)
@@ -212,6 +221,10 @@ def learn(
         elif explore == "random":
             if random_policy is None:
                 raise IsReplayError("random exploration needs a random_policy sampler")
+            policy = random_policy(rng)
+        elif random_policy is not None and _flat(inc.data, flat_sources if flat_sources is not None else [source]):
+            # every stored return of the maximised source(s) is the same: the estimate is
+            # flat and gives no direction, so greedy search would repeat itself; explore
             policy = random_policy(rng)
         elif choose is not None:
             policy, est, ssq, conv = choose(inc.data)

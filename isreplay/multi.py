@@ -176,6 +176,22 @@ class MultiResult:
 
 
 # --------------------------------------------------------------------------- single-source with bounds
+def candidate_starts(data: ReplayData, template: Policy) -> list[Policy]:
+    """Previously sampled policies of ``template``'s class: stored behaviour policies and
+    the components of stored mixtures (a mixture's trial ran one of its components)."""
+    out = [data.policies[j] for j in sampled_starts(data, template)]
+    key = template.constraints().blocks
+    seen = {p.params.tobytes() for p in out}
+    for p in data.policies:
+        for comp in getattr(p, "components", ()) if isinstance(p, MixturePolicy) else ():
+            if type(comp) is type(template) and comp.n_params == template.n_params and comp.constraints().blocks == key:
+                b = comp.params.tobytes()
+                if b not in seen:
+                    seen.add(b)
+                    out.append(comp)
+    return out
+
+
 def bounded_maximize(
     data: ReplayData,
     template: Policy,
@@ -197,8 +213,8 @@ def bounded_maximize(
     """
     sources = data.batch.sources
     bounds = tuple(bounds)
-    cands = sampled_starts(data, template)
-    vals = {j: _all_values(data.policies[j], data, normalized) for j in cands}
+    starts = candidate_starts(data, template)
+    vals = {j: _all_values(p, data, normalized) for j, p in enumerate(starts)}
     vals = {j: v for j, v in vals.items() if np.all(np.isfinite(v[0])) and (theta_max is None or v[1] <= theta_max)}
 
     def meets(v: np.ndarray, upto: int) -> bool:
@@ -217,7 +233,7 @@ def bounded_maximize(
     obj = VectorObjective(data, template, normalized, active, theta_max)
     if feasible_starts:
         j = max(feasible_starts, key=lambda k: float(target_w @ vals[k][0]))
-        x0 = data.policies[j].params
+        x0 = starts[j].params
     else:
         x0 = template.params
     constraints = template.constraints(floor)

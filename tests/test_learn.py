@@ -61,10 +61,21 @@ def test_greedy_normalized_reaches_95_percent_of_the_optimum_within_10_trials():
     for seed in range(10):
         with tempfile.TemporaryDirectory() as d:
             store = Store.create(os.path.join(d, "s"), store_info_for_env(env, LR, {}, None))
-            r = learn(env, store, TabularPolicy.uniform(2, 2), 10, seed=seed)
+            r = learn(env, store, TabularPolicy.uniform(2, 2), 10, seed=seed,
+                      random_policy=lambda g: TabularPolicy.random(2, 2, g))  # as `isreplay learn` does
             best = max(exact_returns(model, it.policy)[0] for it in r.iterations)
             hits += best >= 0.95 * 70.09
     assert hits >= 8
+
+
+def test_a_flat_estimate_makes_the_loop_explore(tmp_path):
+    """With one stored trial (or all returns equal) eq. 2.2 is constant: no direction to
+    climb, so the loop draws a random policy rather than repeating the first one."""
+    env = make_env(LR)
+    store = _store(tmp_path, env)
+    r = learn(env, store, TabularPolicy.uniform(2, 2), 2, seed=0, random_policy=lambda g: TabularPolicy.random(2, 2, g))
+    assert not np.allclose(r.iterations[1].policy.params, r.iterations[0].policy.params)
+    assert r.iterations[1].estimate is None  # explored, not optimised
 
 
 def test_learn_continues_where_it_stopped(tmp_path):
