@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import sys
+from contextlib import contextmanager
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Any, Optional
@@ -67,6 +68,13 @@ def _parse_env_kwargs(text: str | None) -> dict:
     return value
 
 
+@contextmanager
+def _trial_progress(n: int, quiet: bool):
+    """A progress bar on stderr (only on a terminal); yields ``progress(k)`` for k trials done."""
+    with typer.progressbar(length=n, label="trials", file=sys.stderr, hidden=quiet or not sys.stderr.isatty()) as bar:
+        yield lambda k: bar.update(k - bar.pos)
+
+
 def _fmt(x: float) -> str:
     return f"{x:.6g}" if np.isfinite(x) else str(x)
 
@@ -100,10 +108,9 @@ def simulate(
     from isreplay.api import simulate_to_store
 
     kwargs = _parse_env_kwargs(env_kwargs)
-    with typer.progressbar(length=trials, label="trials", file=sys.stderr, hidden=as_json or not sys.stderr.isatty()) as bar:
+    with _trial_progress(trials, quiet=as_json) as progress:
         result = simulate_to_store(
-            env, policy, trials, store, seed=seed, env_kwargs=kwargs, external_memory=external_memory,
-            progress=lambda k: bar.update(k - bar.pos),
+            env, policy, trials, store, seed=seed, env_kwargs=kwargs, external_memory=external_memory, progress=progress,
         )
     if as_json:
         _print_json(result)
@@ -353,11 +360,10 @@ def learn(
     """The live loop: optimise on the store, run one trial, append it, repeat."""
     from isreplay.api import learn_in_env
 
-    show = not as_json and sys.stderr.isatty()
     m, w, b = _method_args(method, joint, weights, alpha, beta)
 
     def progress(it) -> None:
-        if show or not as_json:
+        if not as_json:
             est = "" if it.estimate is None else f"  estimate {_fmt(it.estimate)}"
             typer.echo(f"trial {it.trial_number:5d}/{trials}  return {', '.join(_fmt(v) for v in it.returns)}{est}", err=True)
 
@@ -397,9 +403,9 @@ def evaluate(
     """Monte Carlo evaluation of a policy: mean return per source with its standard error."""
     from isreplay.api import evaluate_in_env
 
-    with typer.progressbar(length=trials, label="trials", file=sys.stderr, hidden=as_json or not sys.stderr.isatty()) as bar:
+    with _trial_progress(trials, quiet=as_json) as progress:
         result = evaluate_in_env(env, policy, trials, seed=seed, env_kwargs=_parse_env_kwargs(env_kwargs),
-                                 external_memory=external_memory, progress=lambda k: bar.update(k - bar.pos))
+                                 external_memory=external_memory, progress=progress)
     if as_json:
         _print_json(result)
         return
