@@ -308,9 +308,6 @@ class PolicyChooser:
         return r.policy, est, ssq, r.converged
 
 
-make_chooser = PolicyChooser  # transitional name used by benchmark scripts
-
-
 def _first_unconstrained(info: StoreInfo, bounds) -> str:
     free = [s for s in info.sources if s not in {b.source for b in bounds}]
     if len(free) != 1:
