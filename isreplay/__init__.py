@@ -9,7 +9,6 @@ from isreplay.estimators import Estimate, MixtureEstimator, ReplayData, WeightSu
 from isreplay.estimators import estimate_value_and_grad
 from isreplay.evaluate import evaluate_policy
 from isreplay.exact import exact_returns
-from isreplay.learn import learn, reinforce
 from isreplay.policies import (
     BoltzmannPolicy,
     Constraints,
@@ -42,10 +41,8 @@ __all__ = [
     "evaluate_policy",
     "exact_returns",
     "finite_model",
-    "learn",
     "make_env",
     "optimize_policy",
-    "reinforce",
     "Constraints",
     "Controller",
     "Estimate",

@@ -183,6 +183,9 @@ class TrialBatch:
 
     def chunks(self, size: int):
         """Yield ``(start, sub_batch)`` for consecutive chunks of at most ``size`` trials."""
+        if size >= self.n_trials:  # one chunk: the batch itself, with its cached views
+            yield 0, self
+            return
         for start in range(0, self.n_trials, size):
             yield start, self.subset(slice(start, min(start + size, self.n_trials)))
 

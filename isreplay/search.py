@@ -273,6 +273,13 @@ class EstimateObjective:
             pol = self.template.with_params(theta)
         except PolicyError:
             return -math.inf, None
+        if not need_grad:  # line-search points: the value alone, from the weight sums
+            sums = MixtureEstimator(self.normalized).weight_sums(pol, self.data)
+            if sums.degenerate or (self.theta_max is not None and sums.sum_sq_normalized() > self.theta_max):
+                return -math.inf, None
+            values = sums.normalized() if self.normalized else sums.unnormalized()
+            f = float(self.weights @ values) if self.weights is not None else float(values[self.source])
+            return (f if np.isfinite(f) else -math.inf), None
         vg = estimate_value_and_grad(pol, self.data, self.normalized)
         if self.weights is not None:
             f, g = float(self.weights @ vg.values), self.weights @ vg.grads
