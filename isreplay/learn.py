@@ -130,7 +130,8 @@ class SampledEstimates:
             self.values = {j: self._estimate(data, j) for j in candidates}
             self.last_full = max(n, 1)
             return self.values
-        known = sorted((j for j in self.values if j in set(candidates)), key=lambda j: -self.values[j][0])
+        allowed = set(candidates)
+        known = sorted((j for j in self.values if j in allowed), key=lambda j: -self.values[j][0])
         recent = candidates[-self.k:]
         for j in set(known[: self.k]) | set(recent):
             self.values[j] = self._estimate(data, j)

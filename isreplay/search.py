@@ -341,7 +341,8 @@ def optimize_policy(
         cands = sampled_starts(data, template)
         if sampled_values is None:
             sampled_values = {j: sampled_value(data.policies[j], data, source, normalized) for j in cands}
-        vals = {j: v for j, v in sampled_values.items() if j in set(cands) and np.isfinite(v[0])}
+        allowed = set(cands)
+        vals = {j: v for j, v in sampled_values.items() if j in allowed and np.isfinite(v[0])}
         ok = {j: v for j, v in vals.items() if theta_max is None or v[1] <= theta_max}
         if ok:
             j = max(ok, key=lambda k: ok[k][0])
