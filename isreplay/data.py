@@ -133,13 +133,14 @@ class TrialBatch:
         return m
 
     @cached_property
-    def _counts_dense(self) -> np.ndarray:
+    def counts_dense(self) -> np.ndarray:
+        """:attr:`counts` as a dense ``(n, X * A)`` array (cached)."""
         return self.counts.toarray()
 
     def counts_matrix(self, dense_max_columns: int = 64):
         """:attr:`counts`, as a dense array when it has few columns (faster products)."""
         if self.n_observations * self.n_actions <= dense_max_columns:
-            return self._counts_dense
+            return self.counts_dense
         return self.counts
 
     @cached_property

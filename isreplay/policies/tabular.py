@@ -106,7 +106,7 @@ class TabularPolicy(Policy):
     def log_likelihood_grad(self, batch: TrialBatch) -> tuple[np.ndarray, np.ndarray]:
         """∂ log A / ∂π(x, a) = N_h(x, a) / π(x, a)."""
         logp = self.log_likelihood(batch)
-        counts = batch.counts.toarray()
+        counts = batch.counts_dense
         with np.errstate(divide="ignore", invalid="ignore"):
             grad = np.where(counts > 0, counts / self._probs.ravel(), 0.0)
         return logp, grad
