@@ -15,7 +15,7 @@ from isreplay.errors import PolicyError, StoreError
 from isreplay.estimators import Estimate, MixtureEstimator, ReplayData
 from isreplay.policies import Policy, load_policy
 from isreplay.simulate import run_trials
-from isreplay.store import SpaceInfo, Store, StoreInfo
+from isreplay.store import SpaceInfo, Store, StoreInfo, policy_id_for
 
 #: trials written per atomic file by :func:`simulate_to_store`.
 TRIALS_PER_FILE = 1_000
@@ -70,7 +70,7 @@ def simulate_to_store(
     _check_fits(pol, env)
     s = Store.create(store, store_info_for_env(env, env_id, env_kwargs, external_memory))
     returns = []
-    pid = None
+    pid = policy_id_for(pol.to_spec())
     done = 0
     for start in range(0, n_trials, TRIALS_PER_FILE):
         count = min(TRIALS_PER_FILE, n_trials - start)
@@ -79,7 +79,6 @@ def simulate_to_store(
             progress=None if progress is None else (lambda k, base=done: progress(base + k)),
         )
         s.append(trials, pol)
-        pid = s.add_policy(pol)
         returns.extend(t.returns for t in trials)
         done += count
     mean = np.mean(returns, axis=0)
