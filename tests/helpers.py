@@ -10,6 +10,7 @@ import numpy as np
 
 from isreplay.data import Trial
 from isreplay.store import SpaceInfo, Store, StoreInfo
+from isreplay.worlds import FiniteModel
 
 
 def discrete_info(n_obs: int = 2, n_act: int = 2, sources=("reward",)) -> StoreInfo:
@@ -38,3 +39,15 @@ def tree_digest(path: Path) -> str:
 
 def make_store(path: Path, info: StoreInfo | None = None) -> Store:
     return Store.create(path, info or discrete_info())
+
+
+def random_model(rng: np.random.Generator, S=4, A=3, X=3, K=2, T=6) -> FiniteModel:
+    """A small world with stochastic starts, moves and observations, and K sources."""
+    return FiniteModel(
+        initial=rng.dirichlet(np.ones(S)),
+        transitions=rng.dirichlet(np.ones(S), size=(S, A)),
+        observations=rng.dirichlet(np.ones(X), size=S),
+        rewards=rng.normal(size=(S, A, S, K)),
+        horizon=T,
+        sources=tuple(f"s{k}" for k in range(K)),
+    )

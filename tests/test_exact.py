@@ -13,6 +13,7 @@ import isreplay.exact as exact_module
 from isreplay.errors import PolicyError
 from isreplay.exact import exact_returns, exact_returns_env
 from isreplay.policies import Controller, TabularPolicy
+from helpers import random_model
 from isreplay.worlds import (
     ExternalMemory,
     FiniteModel,
@@ -26,16 +27,6 @@ from isreplay.worlds import (
 )
 
 
-def random_model(rng: np.random.Generator, S=4, A=3, X=3, K=2, T=4) -> FiniteModel:
-    """A small world with stochastic starts, moves and observations, and two sources."""
-    return FiniteModel(
-        initial=rng.dirichlet(np.ones(S)),
-        transitions=rng.dirichlet(np.ones(S), size=(S, A)),
-        observations=rng.dirichlet(np.ones(X), size=S),
-        rewards=rng.normal(size=(S, A, S, K)),
-        horizon=T,
-        sources=tuple(f"s{k}" for k in range(K)),
-    )
 
 
 def random_controller(rng: np.random.Generator, X: int, A: int, M: int) -> Controller:

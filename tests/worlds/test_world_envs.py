@@ -17,6 +17,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from isreplay.errors import WorldError
+from helpers import random_model
 from isreplay.worlds import (
     FINITE_WORLDS,
     WORLDS,
@@ -52,16 +53,6 @@ EXPECTED_HORIZON = {
 }
 
 
-def random_model(rng: np.random.Generator, S=4, A=3, X=3, K=2, T=6) -> FiniteModel:
-    """A small world with stochastic starts, moves and observations."""
-    return FiniteModel(
-        initial=rng.dirichlet(np.ones(S)),
-        transitions=rng.dirichlet(np.ones(S), size=(S, A)),
-        observations=rng.dirichlet(np.ones(X), size=S),
-        rewards=rng.normal(size=(S, A, S, K)),
-        horizon=T,
-        sources=tuple(f"s{k}" for k in range(K)),
-    )
 
 
 def _check_quietly(env, allowed: tuple[str, ...]) -> None:
