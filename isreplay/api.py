@@ -350,9 +350,14 @@ def learn_in_env(
     weights: Sequence[float] | None = None,
     beta: Sequence[float] | None = None,
     reinforce_options: dict | None = None,
+    stall_window: int | None = None,
 ):
-    """The live loop: optimise on the store, run one trial, append, repeat (``isreplay learn``)."""
-    from isreplay.learn import learn, reinforce
+    """The live loop: optimise on the store, run one trial, append, repeat (``isreplay learn``).
+
+    ``stall_window``: see :func:`isreplay.learn.learn` (default
+    :data:`isreplay.learn.STALL_WINDOW`; 0 disables neighbour trials).
+    """
+    from isreplay.learn import STALL_WINDOW, learn, reinforce
     from isreplay.policies import save_policy
     from isreplay.worlds import make_env
 
@@ -379,7 +384,8 @@ def learn_in_env(
         result = learn(env, s, template, n_trials, source=source, normalized=normalized, theta_max=theta, seed=seed,
                        explore=explore, init=init_policy, random_policy=sampler, until_stable=until_stable,
                        progress=progress, choose=None if chooser.simple else chooser, floor=chooser.floor,
-                       flat_sources=chooser.driving_sources)
+                       flat_sources=chooser.driving_sources,
+                       stall_window=STALL_WINDOW if stall_window is None else stall_window)
     else:
         raise PolicyError(f"unknown learner {learner!r} (is or reinforce)")
     if out is not None and result.best is not None:

@@ -342,6 +342,7 @@ def learn(
     init: Annotated[Optional[Path], typer.Option("--init", help="First policy (default: uniform, or random for fsc).")] = None,
     learner: Annotated[Learner, typer.Option("--learner", help="is: importance sampling; reinforce: Williams' REINFORCE baseline.")] = Learner.is_,
     until_stable: Annotated[bool, typer.Option("--until-stable", help="Stop early by the rule of thesis §5.2.3 (20 stable trials).")] = False,
+    stall_window: Annotated[int, typer.Option("--stall-window", min=0, help="Greedy, one source: after N trials in a row that returned exactly the estimate (the best stored return), run a neighbour of the greedy policy (one distribution moved to another vertex); 0 disables.")] = 2,
     env_kwargs: EnvKwargs = None,
     external_memory: ExternalMemoryOpt = None,
     constraint: ConstraintOpt = None,
@@ -365,7 +366,8 @@ def learn(
     def progress(it) -> None:
         if not as_json:
             est = "" if it.estimate is None else f"  estimate {_fmt(it.estimate)}"
-            typer.echo(f"trial {it.trial_number:5d}/{trials}  return {', '.join(_fmt(v) for v in it.returns)}{est}", err=True)
+            note = "  (neighbour of the greedy policy)" if it.explored else ""
+            typer.echo(f"trial {it.trial_number:5d}/{trials}  return {', '.join(_fmt(v) for v in it.returns)}{est}{note}", err=True)
 
     try:
         result, sources = learn_in_env(
@@ -375,6 +377,7 @@ def learn(
             env_kwargs=_parse_env_kwargs(env_kwargs), external_memory=external_memory, out=out, progress=progress,
             floor=floor, constraints=constraint or (), method=m, weights=w, beta=b,
             reinforce_options={"step_size": step_size, "step_decay": step_decay, "baseline": None if no_baseline else baseline},
+            stall_window=stall_window,
         )
     except KeyboardInterrupt:
         typer.echo(f"isreplay: interrupted; every finished trial is in {store}; run the same command to continue", err=True)

@@ -30,6 +30,8 @@ from isreplay.simulate import run_trial
 from isreplay.store import Store, policy_id_for
 
 CANDIDATES = 16
+#: Greedy trials in a row that returned exactly the estimate before a neighbour is tried.
+STALL_WINDOW = 2
 
 
 # --------------------------------------------------------------------------- incremental mixture
@@ -96,6 +98,34 @@ def _flat(data: ReplayData, sources: list[int]) -> bool:
     return bool(len(r) and np.all(r == r[0]))
 
 
+def _stalled(data: ReplayData, source: int, estimate: float | None, window: int) -> bool:
+    """The last ``window`` trials all returned exactly the chosen policy's estimate, and
+    that is the best stored return: the estimate is flat where the search ends and the
+    next greedy trial would most likely repeat them."""
+    r = data.batch.returns[:, source]
+    if estimate is None or window <= 0 or len(r) < window:
+        return False
+    last = r[-window:]
+    return bool(np.all(last == last[0]) and abs(estimate - last[0]) <= 1e-6 * max(1.0, abs(estimate))
+                and last[0] >= r.max())
+
+
+def neighbour(policy: Policy, rng: np.random.Generator, floor: float = DEFAULT_FLOOR) -> Policy:
+    """``policy`` with one of its probability distributions, drawn at random, moved to
+    another vertex of its (floored) simplex: the most likely entry gives way to another
+    one. Policies without simplex blocks (Boltzmann weights) are returned unchanged."""
+    c = policy.constraints(floor)
+    if not c.blocks:
+        return policy
+    theta = np.array(policy.params, dtype=float)
+    s, e = c.blocks[int(rng.integers(len(c.blocks)))]
+    top = int(np.argmax(theta[s:e]))
+    pick = int(rng.choice([k for k in range(e - s) if k != top]))
+    theta[s:e] = floor
+    theta[s + pick] = 1.0 - floor * (e - s - 1)
+    return policy.with_params(theta)
+
+
 def _concat(a: TrialBatch, b: TrialBatch) -> TrialBatch:
     offsets = np.concatenate([a.offsets, b.offsets[1:] + a.offsets[-1]])
     return TrialBatch(
@@ -148,6 +178,7 @@ class Iteration:
     estimate: float | None
     sum_sq_weights: float | None
     converged: bool | None
+    explored: bool = False  # the policy run was a neighbour of the greedy choice (stalled estimate)
 
 
 @dataclass
@@ -166,6 +197,7 @@ class LearnResult:
             "best_policy": None if self.best is None else self.best.to_spec(),
             "stopped_stable": self.stopped_stable,
             "returns": [{s: float(it.returns[k]) for k, s in enumerate(sources)} for it in self.iterations],
+            "neighbour_trials": [it.trial_number for it in self.iterations if it.explored],
         }
 
 
@@ -191,6 +223,7 @@ def learn(
     choose: Callable[[ReplayData], tuple[Policy, float | None, float | None, bool]] | None = None,
     floor: float = DEFAULT_FLOOR,
     flat_sources: list[int] | None = None,
+    stall_window: int | None = STALL_WINDOW,
 ) -> LearnResult:
     """Run the importance-sampling learning loop until ``store`` holds ``n_trials`` trials.
 
@@ -207,6 +240,14 @@ def learn(
       flat_sources: the sources whose estimates drive the choice (default ``[source]``);
         while every stored return of all of them is equal, the estimate is flat and
         carries no direction, so a policy is drawn with ``random_policy`` instead.
+      stall_window: greedy single-source search only. When the last ``stall_window``
+        trials all returned exactly the chosen policy's estimate and that is the best
+        stored return, the normalised estimate (which cannot exceed the best observed
+        return) is flat around the choice and the greedy policy would repeat those
+        trials; in deterministic worlds the loop then sits on a local optimum (e.g.
+        an 11-delivery controller in load-unload). The next trial then runs a
+        :func:`neighbour` of the greedy choice (one distribution moved to another
+        vertex), recorded as ``Iteration.explored``. ``None`` or 0 disables it.
     """
     data = store.load()
     inc = IncrementalReplay(data)
@@ -217,6 +258,7 @@ def learn(
     for k in range(data.n_trials, n_trials):
         rng = np.random.default_rng(_trial_seed(seed, k) if seed is not None else None)
         est = ssq = conv = None
+        greedy, explored = None, False
         if inc.data.n_trials == 0:
             policy = init or template
         elif explore == "random":
@@ -243,18 +285,20 @@ def learn(
             s = res.estimate.sources[d.batch.sources[source]]
             est, ssq = s.value, s.sum_sq_weights
             result.best, result.best_estimate = policy, est
+            if stall_window and _stalled(inc.data, source, est, stall_window):
+                greedy, policy, explored = policy, neighbour(policy, rng, floor), True
         trial = run_trial(env, policy, rng, seed=_trial_seed(seed, k))
         (tid,) = store.append([trial], policy)
         pid = policy_id_for(policy.to_spec())
         inc.add(trial, policy, pid, tid)
-        it = Iteration(k + 1, policy, pid, trial.returns, est, ssq, conv)
+        it = Iteration(k + 1, policy, pid, trial.returns, est, ssq, conv, explored)
         result.iterations.append(it)
         result.n_trials = k + 1
         if progress is not None:
             progress(it)
         if est is not None:
             history.append(est)
-            chosen.append(policy.params)
+            chosen.append((greedy or policy).params)
             if until_stable and is_stable(chosen, history, until_stable):
                 result.stopped_stable = True
                 break

@@ -136,3 +136,66 @@ def test_stopping_rule_of_section_5_2_3():
     assert not is_stable(p, [1.0] * 20 + [1.2], window=20)
     assert not is_stable(p[:-1] + [np.array([0.52, 0.48])], [1.0] * 21, window=20)
     assert not is_stable(p[:10], [1.0] * 10, window=20)
+
+
+# An 11-delivery 2-state controller for load-unload (a local optimum greedy runs settle
+# on: it bumps the right wall once per 9-step cycle; the optimum, 13, needs 8-step cycles).
+TRAP_11 = {
+    "class": "fsc",
+    "action_probs": [[[1, 0], [0, 1]], [[1, 0], [0, 1]], [[0, 1], [1, 0]], [[1, 0], [0, 1]], [[1, 0], [0, 1]]],
+    "memory_probs": [[[0, 1], [0, 1]], [[0, 1], [1, 0]], [[0, 1], [1, 0]], [[0, 1], [0, 1]], [[1, 0], [1, 0]]],
+    "initial_memory": [1, 0],
+}
+
+
+def test_neighbour_moves_one_distribution_to_another_vertex():
+    from isreplay.learn import neighbour
+    from isreplay.policies import BoltzmannPolicy, FSCPolicy
+
+    rng = np.random.default_rng(0)
+    p = FSCPolicy.random(5, 2, 2, rng)
+    blocks = p.constraints(1e-3).blocks
+    for _ in range(20):
+        q = neighbour(p, rng, 1e-3)
+        changed = [(s, e) for s, e in blocks if not np.allclose(q.params[s:e], p.params[s:e])]
+        assert len(changed) == 1
+        s, e = changed[0]
+        block = q.params[s:e]
+        assert np.isclose(block.sum(), 1.0) and np.isclose(block.min(), 1e-3)
+        assert int(np.argmax(block)) != int(np.argmax(p.params[s:e]))
+    b = BoltzmannPolicy.from_spec({"class": "boltzmann", "features": "leftright_full", "weights": [0.5, -1.0]})
+    assert neighbour(b, rng) is b  # no simplex to move on
+
+
+@pytest.mark.parametrize("window, explored", [(2, True), (0, False)])
+def test_a_stalled_estimate_makes_the_loop_try_a_neighbour(tmp_path, window, explored):
+    """Load-unload is deterministic: once greedy search sits on a near-deterministic
+    controller, its trials repeat the same return, which is also the estimate's maximum
+    (eq. 2.2 cannot exceed the best observed return), so greedy search alone never
+    leaves it. After ``stall_window`` such trials the loop runs a neighbour instead."""
+    from isreplay.policies import FSCPolicy, policy_from_spec
+
+    env_id = "isreplay/LoadUnload-v0"
+    env = make_env(env_id)
+    store = _store(tmp_path, env, env_id)
+    trap = policy_from_spec(TRAP_11)
+    trap = trap.with_params(trap.constraints(1e-3).project(trap.params))
+    rng = np.random.default_rng(1)
+    uniform = FSCPolicy.random(5, 2, 2, rng, concentration=100.0)
+    store.append([run_trial(env, uniform, rng, seed=1)], uniform)
+    returns = []
+    for s in (2, 3):
+        t = run_trial(env, trap, rng, seed=s)
+        store.append([t], trap)
+        returns.append(float(t.returns[0]))
+    assert returns == [11.0, 11.0]  # precondition: the trap's trials repeat themselves
+    assert exact_returns(finite_model(env), trap)[0] < 11.0
+    r = learn(env, store, FSCPolicy.random(5, 2, 2, rng), 4, seed=0, stall_window=window)
+    (it,) = r.iterations
+    assert it.estimate == pytest.approx(11.0, rel=1e-9)
+    assert it.explored is explored
+    assert (r.to_dict(("deliveries",))["neighbour_trials"] == [4]) is explored
+    greedy = r.best
+    differs = int(np.sum([not np.allclose(it.policy.params[s:e], greedy.params[s:e])
+                          for s, e in greedy.constraints().blocks]))
+    assert differs == (1 if explored else 0)
