@@ -14,7 +14,9 @@ so a policy's whole return vector and its gradients come from one pass
   non-negative dot product with every source's gradient (found by searching the
   combinations of active constraints), halving the step when a move would lower any
   source. Only directions and signs of dot products are used, so the result does not
-  change when a source's rewards are multiplied by a positive constant.
+  change when a source's rewards are multiplied by a positive constant. A mixture's
+  returns are estimated component by component, Σₖ αₖ R̂(θₖ) (its true return is that
+  weighted average, §4.2.1), and the step grows back towards η after each accepted step.
 * **Baselines** (fig 4.3): weighted-sum maximisation and the α-mixture of the
   individually optimal policies.
 """
@@ -37,7 +39,6 @@ from isreplay.policies.base import DEFAULT_FLOOR
 from isreplay.search import (
     ConvergenceWarning,
     _box_mask,
-    _project_direction,
     _update_active,
     conjugate_gradient_ascent,
     sampled_starts,
@@ -82,12 +83,32 @@ def _index(sources: Sequence[str], name: str) -> int:
 
 
 # --------------------------------------------------------------------------- objective
+@dataclass(frozen=True)
+class VectorValues:
+    """Estimated returns ``values`` [K] of every source, their gradients ``grads`` [K, d]
+    (``None`` for a value-only evaluation) and the variance proxy Σ w̃² ``sum_sq``."""
+
+    values: np.ndarray
+    grads: np.ndarray | None
+    sum_sq: float
+
+
 @dataclass
 class VectorObjective:
     """θ ↦ estimated returns of every source for ``template.with_params(θ)`` and their gradients.
 
     ``bounds`` turn points that miss any bound into −inf (thesis §4.3.1); ``theta_max``
     does the same for Σ w̃² > θ (controlled search, §3.3).
+
+    With ``componentwise`` and a :class:`MixturePolicy` template, a mixture's return is
+    estimated as the α-weighted average of its components' estimates,
+    R̂ᵢ(Φ) = Σₖ αₖ R̂ᵢ(θₖ), which is what a mixture's true return is (thesis §4.2.1:
+    "the expected return of a mixture policy is a weighted average of the expected
+    returns of its components"); its gradient is αₖ ∂R̂ᵢ(θₖ)/∂θₖ for component k and
+    R̂ᵢ(θₖ) for αₖ, and Σ w̃² is the largest of the components'. Estimating the mixture
+    directly with the normalised estimator instead weights each component by the sum
+    of its importance weights, so the component whose weights happen to sum highest
+    dominates the estimate.
     """
 
     data: ReplayData
@@ -95,16 +116,42 @@ class VectorObjective:
     normalized: bool = True
     bounds: Sequence[Bound] = ()
     theta_max: float | None = None
+    componentwise: bool = False
 
-    def values(self, theta: np.ndarray):
+    def _policy(self, theta: np.ndarray) -> Policy | None:
         try:
-            pol = self.template.with_params(theta)
+            return self.template.with_params(theta)
         except PolicyError:
             return None
-        vg = estimate_value_and_grad(pol, self.data, self.normalized)
-        if not np.all(np.isfinite(vg.values)):
+
+    def _split(self, pol: Policy) -> bool:
+        return self.componentwise and isinstance(pol, MixturePolicy)
+
+    def values(self, theta: np.ndarray, need_grad: bool = True) -> VectorValues | None:
+        pol = self._policy(theta)
+        if pol is None:
             return None
-        return vg
+        if self._split(pol):
+            alpha = np.asarray(pol.weights, float)
+            if need_grad:
+                parts = [estimate_value_and_grad(c, self.data, self.normalized) for c in pol.components]
+                comp_v = np.stack([vg.values for vg in parts])  # [m, K]
+                grads = np.concatenate([a * vg.grads for a, vg in zip(alpha, parts)] + [comp_v.T], axis=1)
+                ssq = max(float(vg.sum_sq) for vg in parts)
+            else:
+                parts = [_all_values(c, self.data, self.normalized) for c in pol.components]
+                comp_v = np.stack([v for v, _ in parts])
+                grads, ssq = None, max(q for _, q in parts)
+            out = VectorValues(alpha @ comp_v, grads, ssq)
+        elif need_grad:
+            vg = estimate_value_and_grad(pol, self.data, self.normalized)
+            out = VectorValues(vg.values, vg.grads, float(vg.sum_sq))
+        else:
+            v, ssq = _all_values(pol, self.data, self.normalized)
+            out = VectorValues(v, None, ssq)
+        if not np.all(np.isfinite(out.values)):
+            return None
+        return out
 
     def feasible(self, vg) -> bool:
         if vg is None:
@@ -118,10 +165,10 @@ class VectorObjective:
         """A function for :func:`conjugate_gradient_ascent`: weights · R(θ), −inf if infeasible."""
 
         def fun(theta: np.ndarray, need_grad: bool = True):
-            vg = self.values(theta)
+            vg = self.values(theta, need_grad)
             if not self.feasible(vg):
                 return -math.inf, None
-            return float(weights @ vg.values), weights @ vg.grads
+            return float(weights @ vg.values), (weights @ vg.grads if need_grad else None)
 
         return fun
 
@@ -252,17 +299,22 @@ def bounded_maximize(
 
 
 # --------------------------------------------------------------------------- joint maximisation
-def constrained_unit_direction(i: int, grads: np.ndarray, tol: float = 1e-12) -> np.ndarray | None:
+def constrained_unit_direction(i: int, grads: np.ndarray, tol: float = 1e-6) -> np.ndarray | None:
     """Δ̄ᵢ: the unit vector maximising v·Δᵢ subject to v·Δⱼ ≥ 0 for every j (fig 4.1 step 4).
 
     Searches the combinations of active constraints: for each subset S of the other
     gradients, v ∝ Δᵢ − Σ_{j∈S} λⱼ Δⱼ with v·Δⱼ = 0 on S (least squares); a candidate
     is valid when λ ≥ 0 (KKT) and every other constraint holds. Returns ``None`` when no
-    direction with positive gain on source i exists.
+    direction gains on source i more than ``tol`` |Δᵢ| (a relative threshold, so
+    rescaling a source changes nothing; at a Pareto-stationary point, e.g. two
+    anti-parallel gradients, the remaining gain is rounding noise).
     """
     gi = grads[i]
+    scale = float(np.linalg.norm(gi))
+    if scale <= 0 or not np.isfinite(scale):
+        return None
     others = [j for j in range(len(grads)) if j != i]
-    best, best_val = None, tol
+    best, best_val = None, tol * scale  # relative: invariant to rescaling any source
     for r in range(len(others) + 1):
         for subset in itertools.combinations(others, r):
             if subset:
@@ -278,7 +330,7 @@ def constrained_unit_direction(i: int, grads: np.ndarray, tol: float = 1e-12) ->
             else:
                 v = gi.copy()
             norm = np.linalg.norm(v)
-            if norm <= tol:
+            if norm <= tol * scale:
                 continue
             v = v / norm
             if np.all(grads @ v >= -1e-10 * np.linalg.norm(grads, axis=1)) and v @ gi > best_val:
@@ -313,6 +365,27 @@ def min_norm_direction(grads: np.ndarray) -> np.ndarray:
     return best if best is not None else np.zeros(grads.shape[1])
 
 
+def _block_projector(c):
+    """A vectorised :func:`isreplay.search._project_direction` for a stack of directions
+    [K, d] sharing one active set (the same projection, one matrix product per call)."""
+    member = np.zeros((c.dim, len(c.blocks)))
+    for j, (s, e) in enumerate(c.blocks):
+        member[s:e, j] = 1.0
+
+    def project(G: np.ndarray, active: np.ndarray) -> np.ndarray:
+        free = (~active).astype(float)
+        D = np.where(active, 0.0, G)
+        if not c.blocks:
+            return D
+        count = free @ member
+        mean = (D @ member) / np.maximum(count, 1.0)
+        D = D - (mean @ member.T) * free
+        D[:, (member @ (count <= 1)) > 0] = 0.0
+        return D
+
+    return project
+
+
 def joint_maximize(
     data: ReplayData,
     template: Policy,
@@ -326,8 +399,21 @@ def joint_maximize(
     eta: float = 0.5,
     eta_min: float = 1e-4,
     max_steps: int = 500,
+    grow: float = 2.0,
+    componentwise: bool = True,
+    rel_tol: float = 1e-9,
 ) -> MultiResult:
-    """The joint maximisation search of thesis fig 4.1 (α-mixture start, β-weighted climb)."""
+    """The joint maximisation search of thesis fig 4.1 (α-mixture start, β-weighted climb).
+
+    ``eta`` is the largest step (fig 4.1's η); a step that would lower any source is
+    halved (step 10) down to ``eta_min``. After an accepted step the step is multiplied
+    by ``grow`` again, up to ``eta`` (``grow=1`` keeps fig 4.1's literal rule, where η
+    only ever shrinks, so one hard step slows the rest of the climb). ``componentwise``
+    estimates the mixture's returns as Σₖ αₖ R̂(θₖ) (see :class:`VectorObjective`).
+    A step counts as lowering a source when it loses more than ``rel_tol`` of its value
+    and as raising one when it gains more (relative, so rescaling a source changes
+    nothing; rounding-level changes decide nothing).
+    """
     sources = data.batch.sources
     k = len(sources)
     alpha = np.asarray(alpha, float)
@@ -343,15 +429,17 @@ def joint_maximize(
         optima.append(bounded_maximize(data, template, e, bounds, normalized=normalized, theta_max=theta_max, floor=floor).policy)
     # step 2: the α-mixture
     mix = MixturePolicy(optima, alpha)
-    obj = VectorObjective(data, mix, normalized, tuple(bounds), theta_max)
+    obj = VectorObjective(data, mix, normalized, tuple(bounds), theta_max, componentwise)
     c = mix.constraints(floor)
     box = _box_mask(c)
+    project = _block_projector(c)
     phi = c.project(mix.params)
     vg = obj.values(phi)
     if vg is None:
         raise EstimationError("the mixture of the individual optima has no estimate (every weight is zero)")
     steps, message = 0, "step size fell below its minimum"
     start_values = vg.values.copy()
+    eta_max, n_eval = eta, 1
     while steps < max_steps:
         # step 3: gradients, projected on one common subspace of feasible directions:
         # sum-to-one always; a reached floor starts active only if every source pushes
@@ -359,7 +447,7 @@ def joint_maximize(
         at_low, at_high = phi <= c.low + 1e-12, box & (phi >= c.high - 1e-12)
         active = np.logical_and.reduce([_update_active(phi, g, c, box) for g in vg.grads])
         while True:
-            grads = np.stack([_project_direction(g, active, c, box) for g in vg.grads])
+            grads = project(vg.grads, active)
             # step 4-5: the constrained unit directions Δ̄ᵢ
             dirs = [constrained_unit_direction(i, grads) for i in range(k)]
             if any(d is None for d, b in zip(dirs, beta) if b > 0):
@@ -382,19 +470,26 @@ def joint_maximize(
         moved = False
         while eta >= eta_min:  # steps 8-10
             cand = c.project(phi + eta * delta)
-            cvg = obj.values(cand)
-            tol = 1e-12 * np.abs(vg.values)  # relative: invariant to rescaling a source
+            cvg = obj.values(cand, need_grad=False)
+            n_eval += 1
+            tol = rel_tol * np.abs(vg.values)  # relative: invariant to rescaling a source
             if obj.feasible(cvg) and np.all(cvg.values >= vg.values - tol) and np.any(cvg.values > vg.values + tol):
-                phi, vg, moved = cand, cvg, True
-                break
+                cvg = obj.values(cand)
+                n_eval += 1
+                if obj.feasible(cvg):
+                    phi, vg, moved = cand, cvg, True
+                    break
             eta /= 2
         if not moved:
             break
         steps += 1
+        eta = min(eta * grow, eta_max)
     best = mix.with_params(phi)
     est = MixtureEstimator(normalized).estimate(best, data)
-    details = {"alpha": alpha.tolist(), "beta": beta.tolist(), "climb_steps": steps,
-               "start_values": dict(zip(sources, map(float, start_values)))}
+    details = {"alpha": alpha.tolist(), "beta": beta.tolist(), "climb_steps": steps, "evaluations": n_eval,
+               "componentwise": componentwise,
+               "start_values": dict(zip(sources, map(float, start_values))),
+               "values": dict(zip(sources, map(float, vg.values)))}
     return MultiResult(best, est, "joint", tuple(bounds), "maximise", True, message, details)
 
 

@@ -1,10 +1,16 @@
 """The multiple-objective experiments of thesis chapter 4 (benchmarks/fig4_3_cooperate.py,
 benchmarks/fig4_5_robot.py).
 
+Fig 4.3 follows the benchmark's protocol: per seed, per-source learning runs
+(``F43.per_source_runs``: 40 trials of source 1, then 40 of source 2, on one store);
+the mixture mixes that learned pair; joint and weighted-sum runs each learn on a copy
+of that store (``F43.Job(..., warmup=store)``), 20 and 40 trials of their own.
+
 Fast tier: the exact facts the figures rest on (the three arms of the cooperate world,
-the weighted-sum switch points, the mixture line) and the weighted-sum learning runs,
-which are cheap. Slow tier: joint maximisation at 0.5/0.5 and the robot constraint
-sweep. Claims not met at the measured budgets are ``xfail`` with the figures in the reason.
+the weighted-sum switch points, the mixture line), the mixture of the learned pair and
+one weighted-sum learning run. Slow tier: joint maximisation at 0.5/0.5, the other
+weighted-sum runs and the robot constraint sweep. Claims not met at the measured
+budgets are ``xfail`` with the figures in the reason.
 """
 
 from __future__ import annotations
@@ -80,20 +86,41 @@ def test_claim_helpers():
     assert c["joint_0.5_reaches_18_both_and_beats_mixture"]["holds"]
 
 
+@pytest.fixture(scope="module")
+def warm40(tmp_path_factory):
+    """The per-source runs of seed 0 (40 + 40 trials, ≈ 5 s): the common start of every method."""
+    return F43.per_source_runs(tmp_path_factory.mktemp("warm") / "store", F43.WARMUP, 0, 0.02)
+
+
+def test_mixture_of_the_per_source_optima_traces_a_line(warm40):
+    """The mixture method on the learned pair: exactly linear in w, and each end is the
+    per-source optimum (seed 0: (26.15, 0.91) and (0.15, 23.73) exact)."""
+    ws = np.linspace(0, 1, 11)
+    rows = F43.mixture_rows(ws, warm40["optima"])
+    assert F43.check_claims(ws, {"mixture": rows})["mixture_straight_line"]["holds"]
+    ends = np.asarray(warm40["optima_exact"])
+    np.testing.assert_allclose(rows[[-1, 0]], ends, atol=1e-9)
+    assert ends[0, 0] > 24 and ends[1, 1] > 22, ends  # each optimum is near its own arm (28)
+
+
 @pytest.mark.parametrize("w,arm", [(0.5, "lower"), pytest.param(0.1, "right", marks=pytest.mark.slow),
                                    pytest.param(0.9, "left", marks=pytest.mark.slow)])
-def test_sum_learning_finds_the_right_arm(w, arm):
-    """Weighted-sum maximisation through the learning loop (40 trials, ≈ 3 s each)."""
-    r = F43.run_job(F43.Job("sum", w, 40, 0, 0.05))
+def test_sum_learning_finds_the_right_arm(warm40, w, arm):
+    """Weighted-sum maximisation through the learning loop, 40 trials on the per-source
+    store (≈ 2–6 s each)."""
+    r = F43.run_job(F43.Job("sum", w, F43.SUM_TRIALS, 0, 0.02, warmup=warm40["store"]))
     assert F43.nearest_arm(r["exact"]) == arm, r["exact"]
     assert np.linalg.norm(np.asarray(r["exact"]) - F43.ARMS[arm]) < 10, r["exact"]
 
 
 def test_fig4_3_script_end_to_end(tmp_path):
-    s = F43.main(["--trials", "6", "--weights", "0", "1", "--methods", "sum", "mixture",
-                  "--workers", "1", "--out", str(tmp_path), "--json"])
+    s = F43.main(["--warmup", "4", "--trials", "3", "--sum-trials", "3", "--weights", "0", "1",
+                  "--methods", "sum", "mixture", "--seeds", "0", "1", "--workers", "1",
+                  "--out", str(tmp_path), "--json"])
     assert (tmp_path / "fig4_3_cooperate.png").stat().st_size > 0
     assert set(s["table"]) == {"sum", "mixture"}
+    assert set(s["claims_per_seed"]) == {"0", "1"}
+    assert {r["job"]["trials"] for r in s["runs"]} == {3} and all(r["job"]["warmup"] for r in s["runs"])
 
 
 def test_fig4_5_script_end_to_end(tmp_path):
@@ -105,35 +132,20 @@ def test_fig4_5_script_end_to_end(tmp_path):
 
 # --------------------------------------------------------------------------- slow tier
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "measured (exact, 40 trials, uniform init): floor 0.02 -> (21.9, 9.6) seed 0, (21.5, 9.8) seed 1; "
-    "floor 0.05 -> (13.1, 12.0), (6.2, 20.8); random init floor 0.02 -> (14.7, 12.2), (13.4, 12.5); "
-    "floor 0.05 random seed 0 -> (11.2, 12.7). The climb from the α-mixture of the two single-source "
-    "optima stops at a local joint optimum short of the lower arm (21, 21)."))
-def test_joint_half_half_reaches_18_on_both_sources():
-    r = F43.run_job(F43.Job("joint", 0.5, 40, 0, 0.05))
-    m = F43.run_job(F43.Job("mixture", 0.5, 40, 0, 0.05))
+def test_joint_half_half_reaches_18_on_both_sources(warm40):
+    """Joint maximisation, 20 trials on the per-source store (≈ 30–60 s); seed 0 measured
+    (19.76, 19.30) exact against the mixture's (13.15, 12.32)."""
+    r = F43.run_job(F43.Job("joint", 0.5, F43.TRIALS, 0, 0.02, warmup=warm40["store"]))
+    m = F43.mixture_rows(np.array([0.5]), warm40["optima"])[0]
     assert min(r["exact"]) >= 18, r["exact"]
-    assert all(a > b for a, b in zip(r["exact"], m["exact"])), (r["exact"], m["exact"])
+    assert all(a > b for a, b in zip(r["exact"], m)), (r["exact"], m)
 
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
-    "measured (40 trials, floor 0.05, seed 0): mixture w=0 (2.2, 24.1), 0.5 (19.0, 9.3), 1 (24.0, 2.2); "
-    "each run learns its own single-source optima from its own 40 trials, so the points scatter "
-    "(R^2 0.81/0.76 over 11 weights); the mixture of fixed optima is exactly linear (fast test)."))
-def test_mixture_learning_traces_a_line():
-    ws = np.array([0.0, 0.5, 1.0])
-    vals = np.array([F43.run_job(F43.Job("mixture", float(w), 40, 0, 0.05))["exact"] for w in ws])
-    lin = F43.linearity(ws, vals)
-    assert all(v["max_abs_residual"] <= 3.0 for v in lin.values()), lin
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "measured (100 trials, 10k MC): seed 1, uniform init: c=0.5 -> 0.055 collisions (goal 1.97), c=1.0 -> "
-    "0.398 (goal 0, stuck); with 10 random trials first: c=0.5 -> 0.715, c=1.0 -> 0.715. 1-2 of 12 runs "
-    "within 0.15 of the constraint."))
+    "measured (seed 1, 100 trials, uniform init, 10k MC): c=0.5 -> 0.427 collisions (goal 9.44), within 0.15 "
+    "of the bound; c=1.0 -> 0.687 collisions (goal 9.07): the bound is met but 0.31 inside it, outside the "
+    "0.15 tolerance, and the goal is lower than at c=0.5 (the looser bound is not used)."))
 def test_robot_constraint_is_met_within_tolerance():
     rs = [F45.run_job(F45.Job(c, 100, 1)) for c in (0.5, 1.0)]
     chk = F45.check(rs, [0.5, 1.0])

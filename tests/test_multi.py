@@ -99,12 +99,88 @@ def test_reward_restructuring_leaves_joint_unchanged_and_changes_sum(coop_data):
 def test_joint_is_no_worse_than_its_starting_mixture(coop_data):
     template = TabularPolicy.uniform(7, 3)
     j = joint_maximize(coop_data, template, [0.5, 0.5])
-    start = j.details["start_values"]
+    start, end = j.details["start_values"], j.details["values"]
     for s in SOURCES:
-        assert j.estimate.sources[s].value >= start[s] - 1e-9
+        assert end[s] >= start[s] - 1e-9
+    # the climb starts at the mixture of optima, estimated component by component
     m = mixture_of_optima(coop_data, template, [0.5, 0.5])
+    est = MixtureEstimator()
+    comp = [est.estimate(c, coop_data) for c in m.policy.components]
     for s in SOURCES:
-        assert m.estimate.sources[s].value == pytest.approx(start[s], rel=1e-9)
+        assert 0.5 * comp[0].sources[s].value + 0.5 * comp[1].sources[s].value == pytest.approx(start[s], rel=1e-9)
+    direct = joint_maximize(coop_data, template, [0.5, 0.5], componentwise=False)
+    for s in SOURCES:
+        assert direct.details["values"][s] >= direct.details["start_values"][s] - 1e-9
+
+
+def test_componentwise_mixture_gradient_matches_finite_differences(coop_data):
+    from isreplay.multi import VectorObjective
+    from isreplay.policies import MixturePolicy
+
+    rng = np.random.default_rng(3)
+    mix = MixturePolicy([TabularPolicy(rng.dirichlet([2, 2, 2], size=7)) for _ in range(2)], [0.3, 0.7])
+    obj = VectorObjective(coop_data, mix, componentwise=True)
+    theta = mix.params
+    vg = obj.values(theta)
+    assert np.allclose(obj.values(theta, need_grad=False).values, vg.values)
+    c = mix.constraints(0.0)
+    member = np.zeros((c.dim, len(c.blocks)))
+    for k, (lo, hi) in enumerate(c.blocks):
+        member[lo:hi, k] = 1.0
+    for _ in range(5):
+        d = rng.normal(size=theta.shape)
+        d -= member @ ((d @ member) / member.sum(axis=0))  # stay on every simplex
+        h = 1e-6
+        fd = (obj.values(theta + h * d, need_grad=False).values - obj.values(theta - h * d, need_grad=False).values) / (2 * h)
+        np.testing.assert_allclose(vg.grads @ d, fd, rtol=1e-4, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def covered_coop_data():
+    """A well-covered cooperate store: 60 trials from each of noisy arm policies, the
+    uniform table and 30 random tables (2220 trials)."""
+    env = make_env("isreplay/Cooperate-v0")
+    rng = np.random.default_rng(2)
+    pols = [_near(a, e) for a in range(3) for e in (0.1, 0.3)] + [TabularPolicy.uniform(7, 3)]
+    pols += [TabularPolicy(rng.dirichlet([1, 1, 1], size=7)) for _ in range(30)]
+    trials, idx = [], []
+    for j, p in enumerate(pols):
+        ts = run_trials(env, p, 60, seed=2000 + 10 * j)
+        trials += ts
+        idx += [j] * len(ts)
+    return ReplayData(TrialBatch.from_trials(trials, 3, 7, SOURCES), pols, np.array(idx))
+
+
+def test_joint_half_half_reaches_the_cooperative_arm_on_a_covered_store(covered_coop_data):
+    """Thesis §4.2.3, fig 4.3: with α = β = 0.5 both sources gain by trading a trip down
+    their own arm for two down the lower arm; joint maximisation finds it (≥ 18 on both,
+    exact), the 0.5/0.5 mixture of the individual optima does not."""
+    from isreplay.exact import exact_returns
+    from isreplay.worlds import finite_model
+
+    model = finite_model(make_env("isreplay/Cooperate-v0"))
+    template = TabularPolicy.uniform(7, 3)
+    j = joint_maximize(covered_coop_data, template, [0.5, 0.5], floor=0.02)
+    m = mixture_of_optima(covered_coop_data, template, [0.5, 0.5], floor=0.02)
+    jx, mx = exact_returns(model, j.policy), exact_returns(model, m.policy)
+    assert np.all(jx >= 18), jx
+    assert np.all(jx > mx), (jx, mx)
+
+
+def test_mixture_of_one_pair_of_optima_is_linear_in_the_weight(coop_data):
+    """The mixture method: one pair of per-source optima, mixed for every w; its exact
+    return is w R(π₁) + (1 − w) R(π₂), a straight line."""
+    from isreplay.exact import exact_returns
+    from isreplay.policies import MixturePolicy
+    from isreplay.worlds import finite_model
+
+    model = finite_model(make_env("isreplay/Cooperate-v0"))
+    template = TabularPolicy.uniform(7, 3)
+    optima = mixture_of_optima(coop_data, template, [0.5, 0.5]).policy.components
+    ws = np.linspace(0, 1, 11)
+    rows = np.array([exact_returns(model, MixturePolicy(optima, [w, 1 - w])) for w in ws])
+    ends = np.array([exact_returns(model, o) for o in optima])
+    np.testing.assert_allclose(rows, ws[:, None] * ends[0] + (1 - ws[:, None]) * ends[1], atol=1e-9)
 
 
 def test_bounded_maximisation_meets_the_bound_and_beats_feasible_samples(coop_data):
