@@ -156,20 +156,19 @@ def loadunload_runs():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="issue claim not met: measured 7/10 seeds reach >= 12 within 50 trials (best policy used; "
-                          "3/10 at trial 50) at commit ae4c5bb; seeds fall into an 11-delivery deterministic controller "
-                          "or overshoot late (see the benchmark report)", strict=False)
 def test_fig3_4_internal_memory_12_deliveries_within_50_trials(loadunload_runs):
     """Issue claim: IS with a 2-state controller reaches ≥ 12 expected deliveries within
-    50 trials in ≥ 8 of 10 seeds (best policy used in trials 1..50)."""
+    50 trials in ≥ 8 of 10 seeds (best policy used in trials 1..50). Measured 8/10 with
+    the stall-window neighbours of ``learn`` (7/10 without them)."""
     reach = H.count_reaching(loadunload_runs["internal"], 12.0, 50)
     assert reach["best"] >= 8, reach
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="issue claim not met: measured 1/10 seeds (IS, tabular over the external-memory encoding, "
-                          "100 trials); the normalised estimate collapses onto the single best trial (sum w~^2 > 0.99 "
-                          "for 78% of the choices), see the benchmark report", strict=False)
+@pytest.mark.xfail(reason="issue claim not met: measured 0/10 seeds (IS, tabular over the external-memory encoding, "
+                          "100 trials, commit b1fdbce; 1/10 before the stall-window neighbours); the chosen policies "
+                          "stay near the uniform start for 50+ trials because the normalised estimate collapses onto "
+                          "the single luckiest trial (sum w~^2 > 0.99), see the benchmark report", strict=False)
 def test_fig3_4_external_memory_12_deliveries_within_100_trials(loadunload_runs):
     reach = H.count_reaching(loadunload_runs["external"], 12.0, 100)
     assert reach["best"] >= 6, reach
