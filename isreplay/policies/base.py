@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any, ClassVar, Sequence
 
 import numpy as np
@@ -98,12 +99,35 @@ class Constraints:
             return False
         return all(abs(theta[s:e].sum() - 1.0) <= 1e-6 for s, e in self.blocks)
 
-    def project(self, theta: np.ndarray) -> np.ndarray:
-        """Euclidean projection onto the feasible set (each block: simplex with floor)."""
-        out = np.clip(np.asarray(theta, dtype=float), self.low, self.high)
+    @cached_property
+    def _block_groups(self) -> list[np.ndarray]:
+        """The simplex blocks grouped by size, each group an index array [blocks, size]."""
+        by_size: dict[int, list[np.ndarray]] = {}
         for s, e in self.blocks:
-            out[s:e] = project_floored_simplex(np.asarray(theta[s:e], dtype=float), self.floor)
+            by_size.setdefault(e - s, []).append(np.arange(s, e))
+        return [np.stack(rows) for rows in by_size.values()]
+
+    def project(self, theta: np.ndarray) -> np.ndarray:
+        """Euclidean projection onto the feasible set (each block: simplex with floor);
+        blocks of one size are projected together."""
+        theta = np.asarray(theta, dtype=float)
+        out = np.clip(theta, self.low, self.high)
+        for idx in self._block_groups:
+            out[idx] = project_floored_simplex_rows(theta[idx], self.floor)
         return out
+
+
+def project_floored_simplex_rows(v: np.ndarray, floor: float) -> np.ndarray:
+    """Project every row of ``v`` [m, k] onto {p : Σ p = 1, p ≥ floor} (as
+    :func:`project_floored_simplex`, all rows at once)."""
+    m, k = v.shape
+    u = v - floor
+    srt = -np.sort(-u, axis=1)
+    css = np.cumsum(srt, axis=1) - (1.0 - floor * k)
+    ok = srt - css / np.arange(1, k + 1) > 0
+    rho = k - 1 - np.argmax(ok[:, ::-1], axis=1)  # the last index where ok holds
+    tau = css[np.arange(m), rho] / (rho + 1)
+    return np.maximum(u - tau[:, None], 0.0) + floor
 
 
 def project_floored_simplex(v: np.ndarray, floor: float) -> np.ndarray:

@@ -1,0 +1,19 @@
+"""Constraints.project: the vectorised projection equals the per-block one."""
+
+import numpy as np
+
+from isreplay.policies.base import Constraints, project_floored_simplex
+
+
+def test_vectorised_projection_equals_per_block_projection():
+    rng = np.random.default_rng(0)
+    parts = [Constraints.simplex(5, 2, 1e-3), Constraints.simplex(3, 4, 1e-3), Constraints.simplex(2, 2, 1e-3)]
+    c = Constraints.concat(parts)
+    for scale in (0.01, 1.0, 10.0):
+        theta = rng.normal(0.3, scale, c.dim)
+        got = c.project(theta)
+        want = np.concatenate([project_floored_simplex(theta[s:e], c.floor) for s, e in c.blocks])
+        np.testing.assert_allclose(got, want, atol=1e-12)
+        assert c.contains(got)
+    box = Constraints.box(np.full(3, -1.0), np.full(3, 2.0))
+    np.testing.assert_allclose(box.project(np.array([-5.0, 0.5, 9.0])), [-1.0, 0.5, 2.0])
