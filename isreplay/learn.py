@@ -113,12 +113,13 @@ def _stalled(data: ReplayData, source: int, estimate: float | None, window: int)
 def neighbour(policy: Policy, rng: np.random.Generator, floor: float = DEFAULT_FLOOR) -> Policy:
     """``policy`` with one of its probability distributions, drawn at random, moved to
     another vertex of its (floored) simplex: the most likely entry gives way to another
-    one. Policies without simplex blocks (Boltzmann weights) are returned unchanged."""
-    c = policy.constraints(floor)
-    if not c.blocks:
+    one. Policies without a simplex of two or more entries (Boltzmann weights) are
+    returned unchanged."""
+    blocks = [(s, e) for s, e in policy.constraints(floor).blocks if e - s >= 2]
+    if not blocks:
         return policy
     theta = np.array(policy.params, dtype=float)
-    s, e = c.blocks[int(rng.integers(len(c.blocks)))]
+    s, e = blocks[int(rng.integers(len(blocks)))]
     top = int(np.argmax(theta[s:e]))
     pick = int(rng.choice([k for k in range(e - s) if k != top]))
     theta[s:e] = floor
@@ -298,7 +299,7 @@ def learn(
             progress(it)
         if est is not None:
             history.append(est)
-            chosen.append((greedy or policy).params)
+            chosen.append((policy if greedy is None else greedy).params)
             if until_stable and is_stable(chosen, history, until_stable):
                 result.stopped_stable = True
                 break

@@ -165,6 +165,10 @@ def test_neighbour_moves_one_distribution_to_another_vertex():
         assert int(np.argmax(block)) != int(np.argmax(p.params[s:e]))
     b = BoltzmannPolicy.from_spec({"class": "boltzmann", "features": "leftright_full", "weights": [0.5, -1.0]})
     assert neighbour(b, rng) is b  # no simplex to move on
+    one_state = FSCPolicy.random(3, 2, 1, rng)  # memory blocks of size 1 cannot move
+    for _ in range(10):
+        q = neighbour(one_state, rng, 1e-3)
+        np.testing.assert_allclose(q.params[6:], one_state.params[6:])
 
 
 @pytest.mark.parametrize("window, explored", [(2, True), (0, False)])
