@@ -41,6 +41,7 @@ from isreplay.search import (
     _box_mask,
     _update_active,
     conjugate_gradient_ascent,
+    project_directions,
     sampled_starts,
 )
 
@@ -365,27 +366,6 @@ def min_norm_direction(grads: np.ndarray) -> np.ndarray:
     return best if best is not None else np.zeros(grads.shape[1])
 
 
-def _block_projector(c):
-    """A vectorised :func:`isreplay.search._project_direction` for a stack of directions
-    [K, d] sharing one active set (the same projection, one matrix product per call)."""
-    member = np.zeros((c.dim, len(c.blocks)))
-    for j, (s, e) in enumerate(c.blocks):
-        member[s:e, j] = 1.0
-
-    def project(G: np.ndarray, active: np.ndarray) -> np.ndarray:
-        free = (~active).astype(float)
-        D = np.where(active, 0.0, G)
-        if not c.blocks:
-            return D
-        count = free @ member
-        mean = (D @ member) / np.maximum(count, 1.0)
-        D = D - (mean @ member.T) * free
-        D[:, (member @ (count <= 1)) > 0] = 0.0
-        return D
-
-    return project
-
-
 def joint_maximize(
     data: ReplayData,
     template: Policy,
@@ -432,7 +412,6 @@ def joint_maximize(
     obj = VectorObjective(data, mix, normalized, tuple(bounds), theta_max, componentwise)
     c = mix.constraints(floor)
     box = _box_mask(c)
-    project = _block_projector(c)
     phi = c.project(mix.params)
     vg = obj.values(phi)
     if vg is None:
@@ -447,7 +426,7 @@ def joint_maximize(
         at_low, at_high = phi <= c.low + 1e-12, box & (phi >= c.high - 1e-12)
         active = np.logical_and.reduce([_update_active(phi, g, c, box) for g in vg.grads])
         while True:
-            grads = project(vg.grads, active)
+            grads = project_directions(vg.grads, active, c)
             # step 4-5: the constrained unit directions Δ̄ᵢ
             dirs = [constrained_unit_direction(i, grads) for i in range(k)]
             if any(d is None for d, b in zip(dirs, beta) if b > 0):

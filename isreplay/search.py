@@ -79,17 +79,21 @@ def _update_active(x: np.ndarray, g: np.ndarray, c: Constraints, box: np.ndarray
     return active
 
 
-def _project_direction(g: np.ndarray, active: np.ndarray, c: Constraints, box: np.ndarray) -> np.ndarray:
-    """Project a direction onto the subspace of the active constraints."""
-    d = np.where(active, 0.0, g).astype(float)
-    for s, e in c.blocks:
-        free = ~active[s:e]
-        block = d[s:e]
-        if free.sum() <= 1:
-            block[:] = 0.0
-        else:
-            block[free] -= block[free].mean()  # keep Σ = 1
-    return d
+def project_directions(G: np.ndarray, active: np.ndarray, c: Constraints) -> np.ndarray:
+    """Project directions ``G`` [K, d] (or one, [d]) sharing one active set onto the
+    subspace of the active constraints: active coordinates are zeroed, each simplex
+    block keeps Σ = 0 over its free entries, and a block with at most one free entry
+    cannot move."""
+    D = np.where(active, 0.0, np.asarray(G, dtype=float))
+    if not c.blocks:
+        return D
+    member = c.membership
+    free = (~active).astype(float)
+    count = free @ member
+    mean = (D @ member) / np.maximum(count, 1.0)
+    D = D - (mean @ member.T) * free
+    D[..., (member @ (count <= 1)) > 0] = 0.0
+    return D
 
 
 # --------------------------------------------------------------------------- ascent
@@ -135,7 +139,7 @@ def conjugate_gradient_ascent(
     it = 0
     for it in range(1, max_iter + 1):
         active = _update_active(x, g, c, box)
-        gp = _project_direction(g, active, c, box)
+        gp = project_directions(g, active, c)
         norm = float(np.linalg.norm(gp))
         if norm < 1e-14 or not np.isfinite(norm):
             message, converged = "projected gradient is zero", True
@@ -144,7 +148,7 @@ def conjugate_gradient_ascent(
         d = u
         if d_prev is not None and prev_active is not None and np.array_equal(active, prev_active):
             beta = max(0.0, float(u @ (u - u_prev)))  # Polak–Ribière on unit gradients
-            cand = _project_direction(u + beta * d_prev, active, c, box)
+            cand = project_directions(u + beta * d_prev, active, c)
             if float(cand @ u) > 0:
                 d = cand / np.linalg.norm(cand)
         alpha, x_new, f_new = _line_search(value, x, f, d, c, step, scale, line_search_tol)

@@ -107,6 +107,14 @@ class Constraints:
             by_size.setdefault(e - s, []).append(np.arange(s, e))
         return [np.stack(rows) for rows in by_size.values()]
 
+    @cached_property
+    def membership(self) -> np.ndarray:
+        """[dim, blocks] 0/1 matrix: entry (i, j) is 1 when coordinate i is in simplex block j."""
+        m = np.zeros((self.dim, len(self.blocks)))
+        for j, (s, e) in enumerate(self.blocks):
+            m[s:e, j] = 1.0
+        return m
+
     def project(self, theta: np.ndarray) -> np.ndarray:
         """Euclidean projection onto the feasible set (each block: simplex with floor);
         blocks of one size are projected together."""
@@ -118,8 +126,8 @@ class Constraints:
 
 
 def project_floored_simplex_rows(v: np.ndarray, floor: float) -> np.ndarray:
-    """Project every row of ``v`` [m, k] onto {p : Σ p = 1, p ≥ floor} (as
-    :func:`project_floored_simplex`, all rows at once)."""
+    """Project every row of ``v`` [m, k] onto {p : Σ p = 1, p ≥ floor} (sort-based
+    simplex projection, all rows at once)."""
     m, k = v.shape
     u = v - floor
     srt = -np.sort(-u, axis=1)
@@ -128,20 +136,6 @@ def project_floored_simplex_rows(v: np.ndarray, floor: float) -> np.ndarray:
     rho = k - 1 - np.argmax(ok[:, ::-1], axis=1)  # the last index where ok holds
     tau = css[np.arange(m), rho] / (rho + 1)
     return np.maximum(u - tau[:, None], 0.0) + floor
-
-
-def project_floored_simplex(v: np.ndarray, floor: float) -> np.ndarray:
-    """Project ``v`` onto {p : Σ p = 1, p ≥ floor} (sort-based simplex projection)."""
-    k = len(v)
-    mass = 1.0 - floor * k
-    u = v - floor
-    # project u onto the simplex of total mass `mass`
-    srt = np.sort(u)[::-1]
-    css = np.cumsum(srt) - mass
-    ind = np.arange(1, k + 1)
-    rho = np.nonzero(srt - css / ind > 0)[0][-1]
-    tau = css[rho] / (rho + 1)
-    return np.maximum(u - tau, 0.0) + floor
 
 
 class Policy(abc.ABC):

@@ -2,7 +2,19 @@
 
 import numpy as np
 
-from isreplay.policies.base import Constraints, project_floored_simplex
+from isreplay.policies.base import Constraints
+
+
+def project_floored_simplex(v, floor):
+    """Reference: bisection on the shift τ of max(v - τ, floor) so that Σ = 1."""
+    lo, hi = v.min() - 1.0, v.max()
+    for _ in range(200):
+        tau = 0.5 * (lo + hi)
+        if np.maximum(v - tau, floor).sum() > 1.0:
+            lo = tau
+        else:
+            hi = tau
+    return np.maximum(v - 0.5 * (lo + hi), floor)
 
 
 def test_vectorised_projection_equals_per_block_projection():
