@@ -45,7 +45,7 @@ class RunSpec:
     """One learning run, as ``isreplay learn`` would do it.
 
     ``init``: ``"uniform"`` (the template), ``"random"`` (the class's random sampler
-    seeded with ``seed``, as the CLI does for fsc policies and random exploration) or
+    seeded with ``seed``, as the CLI does for fsc and factored policies and random exploration) or
     ``"cli"`` (whatever the CLI would choose), or ``"dirichlet:C"`` (fsc only: every
     distribution drawn from a symmetric Dirichlet(C), C = 1 being the CLI's sampler). ``checkpoints``: for each n, the exact
     return of the greedy optimum of the estimate on the first n trials is recorded
@@ -102,7 +102,7 @@ def _init_policy(spec: RunSpec, template, sampler):
         c = float(spec.init.split(":", 1)[1])
         return FSCPolicy.random(template.n_observations, template.n_actions, template.n_memory,
                                 np.random.default_rng(spec.seed), concentration=c)
-    if spec.init == "random" or (spec.init == "cli" and (spec.explore == "random" or spec.policy_class == "fsc")):
+    if spec.init == "random" or (spec.init == "cli" and (spec.explore == "random" or spec.policy_class in ("fsc", "factored"))):
         return sampler(np.random.default_rng(spec.seed))
     return None
 

@@ -167,7 +167,10 @@ def exact_for_env(
 
 
 # --------------------------------------------------------------------------- policy classes
-POLICY_CLASS_NAMES = ("tabular", "fsc", "boltzmann")
+POLICY_CLASS_NAMES = ("tabular", "factored", "fsc", "boltzmann")
+#: Classes with memory (internal, or external memory writes): their first policy is drawn
+#: at random, since a uniform one makes the memory a coin flip that carries nothing.
+MEMORY_CLASSES = ("fsc", "factored")
 
 
 def policy_template(
@@ -177,15 +180,24 @@ def policy_template(
     features: str | None = None,
 ) -> tuple[Policy, Callable[[np.random.Generator], Policy]]:
     """A uniform policy of a class fitting the store's spaces, and a sampler of random ones."""
-    from isreplay.policies import BoltzmannPolicy, FSCPolicy, TabularPolicy, get_feature_map
+    from isreplay.policies import BoltzmannPolicy, FactoredPolicy, FSCPolicy, TabularPolicy, get_feature_map
 
     obs, n_act = info.observation_space, info.action_space.n
-    if policy_class in ("tabular", "fsc") and not obs.discrete:
+    if policy_class in ("tabular", "factored", "fsc") and not obs.discrete:
         raise PolicyError(f"a {policy_class} policy needs a discrete observation space; use --policy-class boltzmann")
     if policy_class == "tabular":
         if memory_states not in (None, 1):
             raise PolicyError("--memory-states applies to fsc policies (a table has none)")
         return TabularPolicy.uniform(obs.n, n_act), lambda rng: TabularPolicy.random(obs.n, n_act, rng)
+    if policy_class == "factored":
+        if memory_states not in (None, 1):
+            raise PolicyError("--memory-states applies to fsc policies (a factored table's memory is external)")
+        if not info.external_memory:
+            raise PolicyError("a factored policy needs a product action space: a world with --external-memory K "
+                              "(factors: the world's action and the memory write)")
+        sizes = (n_act // info.external_memory, info.external_memory)
+        return (FactoredPolicy.uniform(obs.n, sizes),
+                lambda rng: FactoredPolicy.random(obs.n, sizes, rng))
     if policy_class == "fsc":
         k = memory_states or 2
         if k < 1:
@@ -362,32 +374,33 @@ def learn_in_env(
     from isreplay.worlds import make_env
 
     env = make_env(env_id, env_kwargs, external_memory=external_memory)
-    s = Store.create(store, store_info_for_env(env, env_id, env_kwargs, external_memory))
-    template, sampler = policy_template(policy_class, s.info, memory_states, features)
+    info = store_info_for_env(env, env_id, env_kwargs, external_memory)
+    template, sampler = policy_template(policy_class, info, memory_states, features)  # checked before any store is made
+    chooser = PolicyChooser(info, template, maximize=maximize, theta=theta, normalized=normalized, floor=floor,
+                           constraints=constraints, method=method, weights=weights, beta=beta)
     init_policy = None
     if init is not None:
-        init_policy = _policy_arg(init, s.info.default_features)
+        init_policy = _policy_arg(init, info.default_features)
         _check_fits(init_policy, env)
         if type(init_policy) is not type(template) or init_policy.n_params != template.n_params:
             raise PolicyError("--init must be a policy of the searched class and shape")
-    elif explore == "random" or policy_class == "fsc":
+    elif explore == "random" or policy_class in MEMORY_CLASSES:
         init_policy = sampler(np.random.default_rng(seed))
-    chooser = PolicyChooser(s.info, template, maximize=maximize, theta=theta, normalized=normalized, floor=floor,
-                           constraints=constraints, method=method, weights=weights, beta=beta)
+    if learner not in ("is", "reinforce"):
+        raise PolicyError(f"unknown learner {learner!r} (is or reinforce)")
+    if learner == "reinforce" and not chooser.simple:
+        raise PolicyError("--learner reinforce maximises one source; it takes no constraints or weights")
+    s = Store.create(store, info)  # every option is checked: only now is a store made
     source = chooser.source
     if learner == "reinforce":
-        if not chooser.simple:
-            raise PolicyError("--learner reinforce maximises one source; it takes no constraints or weights")
         result = reinforce(env, s, init_policy or template, n_trials, source=source, seed=seed, progress=progress,
                            **(reinforce_options or {}))
-    elif learner == "is":
+    else:
         result = learn(env, s, template, n_trials, source=source, normalized=normalized, theta_max=theta, seed=seed,
                        explore=explore, init=init_policy, random_policy=sampler, until_stable=until_stable,
                        progress=progress, choose=None if chooser.simple else chooser, floor=chooser.floor,
                        flat_sources=chooser.driving_sources,
                        stall_window=STALL_WINDOW if stall_window is None else stall_window)
-    else:
-        raise PolicyError(f"unknown learner {learner!r} (is or reinforce)")
     if out is not None and result.best is not None:
         save_policy(result.best, out)
     return result, s.info.sources

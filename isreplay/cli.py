@@ -211,6 +211,7 @@ def exact(
 
 class PolicyClassName(str, Enum):
     tabular = "tabular"
+    factored = "factored"
     fsc = "fsc"
     boltzmann = "boltzmann"
 
@@ -225,7 +226,7 @@ class Learner(str, Enum):
     reinforce = "reinforce"
 
 
-PolicyClassOpt = Annotated[PolicyClassName, typer.Option("--policy-class", help="Policy class to search.")]
+PolicyClassOpt = Annotated[PolicyClassName, typer.Option("--policy-class", help="Policy class to search (factored: one table for the move and one for the write of --external-memory).")]
 MemoryOpt = Annotated[Optional[int], typer.Option("--memory-states", min=1, help="Memory states of an fsc policy (default 2).")]
 FeaturesOpt = Annotated[Optional[str], typer.Option("--features", help="Boltzmann feature map (default: the world's).")]
 MaximizeOpt = Annotated[Optional[str], typer.Option("--maximize", help="Reward source to maximise (needed when there are several).")]
@@ -339,7 +340,7 @@ def learn(
     seed: Annotated[Optional[int], typer.Option("--seed", help="Seed; trial k uses a seed derived from (S, k), so reruns continue reproducibly.")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="Write the final chosen policy here (JSON).")] = None,
     explore: Annotated[Explore, typer.Option("--explore", help="greedy: maximise the estimate; random: sample policies (thesis fig 2.4).")] = Explore.greedy,
-    init: Annotated[Optional[Path], typer.Option("--init", help="First policy (default: uniform, or random for fsc).")] = None,
+    init: Annotated[Optional[Path], typer.Option("--init", help="First policy (default: uniform; random for fsc and factored).")] = None,
     learner: Annotated[Learner, typer.Option("--learner", help="is: importance sampling; reinforce: Williams' REINFORCE baseline.")] = Learner.is_,
     until_stable: Annotated[bool, typer.Option("--until-stable", help="Stop early by the rule of thesis §5.2.3 (20 stable trials).")] = False,
     stall_window: Annotated[int, typer.Option("--stall-window", min=0, help="Greedy, one source: after N trials in a row that returned exactly the estimate (the best stored return), run a neighbour of the greedy policy (one distribution moved to another vertex); 0 disables.")] = 2,

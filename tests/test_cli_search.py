@@ -75,6 +75,32 @@ def test_learn_reinforce_with_external_memory(capsys, tmp_path):
     assert Store.open(tmp_path / "s").info.external_memory == 2
 
 
+def test_learn_factored_external_memory_then_optimize_and_exact(capsys, tmp_path):
+    """--policy-class factored: one table for the move and one for the memory write; the
+    stored policies are factored, optimize searches that class, exact judges it on the
+    wrapped world (what the policy's joint table says)."""
+    s, best = tmp_path / "s", tmp_path / "best.json"
+    code, stdout, err = run(capsys, "learn", "isreplay/LoadUnload-v0", "--store", s, "--policy-class", "factored",
+                            "--external-memory", "2", "--trials", "4", "--seed", "0", "--json")
+    assert code == 0, err
+    assert json.loads(stdout)["best_policy"]["class"] == "factored"
+    code, stdout, err = run(capsys, "optimize", s, "--policy-class", "factored", "--out", best, "--json")
+    assert code == 0, err
+    spec = json.loads(best.read_text())
+    assert spec["class"] == "factored" and [len(t[0]) for t in spec["factors"]] == [2, 2]
+    code, stdout, err = run(capsys, "exact", "isreplay/LoadUnload-v0", "--external-memory", "2", "--policy", best, "--json")
+    assert code == 0, err
+    assert 0.0 <= json.loads(stdout)["sources"]["deliveries"]["value"] <= 13.0
+
+
+def test_factored_needs_external_memory(capsys, tmp_path):
+    code, _, err = run(capsys, "learn", "isreplay/LoadUnload-v0", "--store", tmp_path / "s", "--policy-class", "factored",
+                       "--trials", "2")
+    assert code != 0
+    assert "factored policy needs a product action space" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "s").exists()  # options are checked before a store is made
+
+
 def test_surface_plot_and_json(capsys, store, tmp_path):
     png = tmp_path / "surface.png"
     code, stdout, err = run(capsys, "surface", store, "--target", DATA / "target.json", "--vary", "probs[0][0]=0:1:11",

@@ -13,6 +13,7 @@ from typing import Any
 from isreplay.errors import PolicyError
 from isreplay.policies.base import DEFAULT_FLOOR, Constraints, Controller, Policy
 from isreplay.policies.boltzmann import BoltzmannPolicy
+from isreplay.policies.factored import FactoredPolicy
 from isreplay.policies.features import FEATURE_MAPS, FeatureMap, get_feature_map
 from isreplay.policies.fsc import FSCPolicy
 from isreplay.policies.mixture import MixturePolicy
@@ -20,6 +21,7 @@ from isreplay.policies.tabular import TabularPolicy
 
 POLICY_CLASSES: dict[str, type[Policy]] = {
     TabularPolicy.kind: TabularPolicy,
+    FactoredPolicy.kind: FactoredPolicy,
     FSCPolicy.kind: FSCPolicy,
     BoltzmannPolicy.kind: BoltzmannPolicy,
     MixturePolicy.kind: MixturePolicy,
@@ -71,6 +73,7 @@ __all__ = [
     "Controller",
     "FEATURE_MAPS",
     "FSCPolicy",
+    "FactoredPolicy",
     "FeatureMap",
     "MixturePolicy",
     "Policy",

@@ -12,6 +12,7 @@ from isreplay.data import Trial, TrialBatch
 from isreplay.policies import (
     BoltzmannPolicy,
     Constraints,
+    FactoredPolicy,
     FSCPolicy,
     MixturePolicy,
     Policy,
@@ -118,6 +119,10 @@ def _tabular(rng):
     return TabularPolicy.random(5, 3, rng)
 
 
+def _factored(rng):
+    return FactoredPolicy.random(4, (3, 2), rng)
+
+
 def _fsc1(rng):
     return FSCPolicy.random(4, 3, 1, rng)
 
@@ -155,6 +160,7 @@ def _mixture_robot(rng):
 
 CASES: dict[str, Case] = {
     "tabular": _tabular,
+    "factored": _factored,
     "fsc-1": _fsc1,
     "fsc-3": _fsc3,
     "boltzmann-leftright_full": _bz_leftright,

@@ -15,6 +15,7 @@ FSC_OK = {
 }
 TAB_OK = {"class": "tabular", "probs": [[0.5, 0.5]]}
 BZ_OK = {"class": "boltzmann", "weights": [0.0, 1.0], "features": "leftright_full"}
+FAC_OK = {"class": "factored", "factors": [[[0.5, 0.5], [1.0, 0.0]], [[0.2, 0.8], [0.5, 0.5]]]}
 MIX_OK = {"class": "mixture", "weights": [0.5, 0.5], "components": [TAB_OK, {"class": "tabular", "probs": [[1.0, 0.0]]}]}
 
 BAD = {
@@ -26,6 +27,13 @@ BAD = {
     "tabular missing": ({"class": "tabular"}, "needs a 'probs' table"),
     "tabular sum": ({"class": "tabular", "probs": [[0.5, 0.6]]}, "probs[0] sums to 1.1"),
     "tabular negative": ({"class": "tabular", "probs": [[1.5, -0.5]]}, "probs[0, 1] is negative"),
+    # factored
+    "factored missing": ({"class": "factored"}, "needs 'factors'"),
+    "factored empty": ({"class": "factored", "factors": []}, "non-empty list of factor tables"),
+    "factored not a list": ({"class": "factored", "factors": {"a": 1}}, "non-empty list of factor tables"),
+    "factored sum": ({"class": "factored", "factors": [[[0.5, 0.6]], [[1.0, 0.0]]]}, "factors[0][0] sums to 1.1"),
+    "factored rows": ({"class": "factored", "factors": [[[0.5, 0.5], [1.0, 0.0]], [[1.0, 0.0]]]},
+                      "different numbers of observations: [2, 1]"),
     # fsc
     "fsc missing": ({k: v for k, v in FSC_OK.items() if k != "memory_probs"}, "missing 'memory_probs'"),
     "fsc sum": ({**FSC_OK, "action_probs": [[[0.5, 0.5], [0.2, 0.9]]]}, "action_probs[0, 1] sums to 1.1"),
@@ -67,7 +75,7 @@ def test_malformed_spec(name):
     assert "\n" not in text
 
 
-@pytest.mark.parametrize("spec", [FSC_OK, TAB_OK, BZ_OK, MIX_OK])
+@pytest.mark.parametrize("spec", [FSC_OK, TAB_OK, FAC_OK, BZ_OK, MIX_OK])
 def test_valid_specs(spec):
     """The unmodified specs above are valid, so each bad one fails for its stated reason."""
     assert policy_from_spec(spec).to_spec()["class"] == spec["class"]
