@@ -4,11 +4,15 @@ Three learners, 10 runs each (seeds 0..9), every policy used judged by its exact
 expected deliveries (optimum 13):
 
 * REINFORCE with external memory (k = 2: observations (cell, memory), 10 of them;
-  actions (move, memory write), 4 of them), tabular policy, uniform start, 500 trials;
+  actions (move, memory write), 4 of them), the factored table of the IS learner below,
+  uniform start, 500 trials;
   step size / decay / baseline: the best of a small grid (``--reinforce-grid`` reruns
   the grid);
-* normalised importance sampling with external memory (tabular over the same 10 x 4
-  encoding), greedy, uniform start, 100 trials;
+* normalised importance sampling with external memory: a factored table over the same
+  encoding, π_a(x, m, a) π_m(x, m, m') (20 free parameters, the finite-state
+  controller's factoring, so the two memory models differ only in whether the memory is
+  logged), greedy, random start (as ``isreplay learn`` does for factored policies), 100
+  trials;
 * normalised importance sampling with internal memory (a 2-state finite-state
   controller, 20 free parameters), greedy, random start (as ``isreplay learn`` does
   for fsc policies), 50 trials.
@@ -39,7 +43,8 @@ TARGET = 12.0
 
 #: The REINFORCE setting used by default: the best of REINFORCE_GRID (seeds 0..2, 500
 #: trials, ranked by runs ending at ≥ 12 then by the mean exact return of the final
-#: policy: 3.54 here against 2.72 to 3.10 for the other five; ``--reinforce-grid``).
+#: policy, on the factored table: 4.11 here against 2.96 to 3.78 for the other five;
+#: ``--reinforce-grid --grid-runs 3``).
 REINFORCE_DEFAULT = dict(step_size=0.003, step_decay=0.0, baseline=0.9)
 REINFORCE_GRID = [
     dict(step_size=0.001, step_decay=0.0, baseline=0.9),
@@ -59,11 +64,11 @@ def _rf_key(kw: dict) -> str:
 
 def spec(part: str, seed: int, trials: int, rf: dict | None = None) -> H.RunSpec:
     if part == "reinforce":
-        return H.RunSpec(ENV, "tabular", trials, seed, learner="reinforce", external_memory=2, init="uniform",
+        return H.RunSpec(ENV, "factored", trials, seed, learner="reinforce", external_memory=2, init="uniform",
                          reinforce=tuple(sorted((rf or REINFORCE_DEFAULT).items())),
                          label=f"REINFORCE, external memory ({_rf_key(rf or REINFORCE_DEFAULT)})")
     if part == "external":
-        return H.RunSpec(ENV, "tabular", trials, seed, external_memory=2, init="uniform",
+        return H.RunSpec(ENV, "factored", trials, seed, external_memory=2, init="random",
                          label="IS, external memory")
     if part == "internal":
         return H.RunSpec(ENV, "fsc", trials, seed, memory_states=2, init="random", label="IS, internal memory")

@@ -4,7 +4,8 @@ Blind load-unload (3 cells, one observation, optimum 25 deliveries in 100 steps)
 
 * internal memory: a 4-state finite-state controller, greedy, random start;
 * external memory: k = 4 (observations = the 4 memory states, actions = (move, write),
-  8 of them), tabular, greedy, uniform start.
+  8 of them), a factored table π_a(m, a) π_m(m, m') (the controller's factoring),
+  greedy, random start.
 
 Each policy used is judged by its exact expected deliveries. Printed: the number of
 trials each needs to reach ≥ 20 deliveries (median over runs; a run that never gets
@@ -33,7 +34,7 @@ PARTS = ("internal", "external")
 def spec(part: str, seed: int, trials: int) -> H.RunSpec:
     if part == "internal":
         return H.RunSpec(ENV, "fsc", trials, seed, memory_states=4, init="random", label="IS, internal memory (4 states)")
-    return H.RunSpec(ENV, "tabular", trials, seed, external_memory=4, init="uniform", label="IS, external memory (k=4)")
+    return H.RunSpec(ENV, "factored", trials, seed, external_memory=4, init="random", label="IS, external memory (k=4)")
 
 
 def main(argv=None) -> int:

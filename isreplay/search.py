@@ -30,6 +30,14 @@ from isreplay.policies.base import DEFAULT_FLOOR, Constraints, Policy
 
 GOLDEN = (math.sqrt(5) - 1) / 2  # 0.618...
 
+#: Relative tolerance at which the greedy policy search stops climbing (the gain per
+#: conjugate-gradient step below ``SEARCH_FTOL · |estimate|``). Climbing further, to
+#: 1e-9, lets the chosen policy commit harder to the best trial: external-memory
+#: load-unload then reached 12 deliveries within 100 trials in 18 of 40 runs against 7
+#: of 40, but internal memory fell to 7 of 10 on its seeds and the fig 4.3 joint run
+#: on seed 0 to (15.3, 20.4), so the default stays here.
+SEARCH_FTOL = 1e-6
+
 
 class ConvergenceWarning(UserWarning):
     """The search stopped at its iteration limit before converging."""
@@ -323,6 +331,7 @@ def optimize_policy(
     start: Policy | None = None,
     sampled_values: dict[int, tuple[float, float]] | None = None,
     max_iter: int = 100,
+    ftol: float = SEARCH_FTOL,
 ) -> SearchResult:
     """Greedy search (§2.6) of ``template``'s class on the estimate of one source.
 
@@ -368,7 +377,7 @@ def optimize_policy(
     x0 = constraints.project(start.params)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ConvergenceWarning)
-        res = conjugate_gradient_ascent(objective, x0, constraints, max_iter=max_iter)
+        res = conjugate_gradient_ascent(objective, x0, constraints, max_iter=max_iter, ftol=ftol)
     for w in caught:
         warnings.warn(w.message, w.category, stacklevel=2)
     best = template.with_params(res.theta)

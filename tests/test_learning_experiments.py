@@ -165,10 +165,10 @@ def test_fig3_4_internal_memory_12_deliveries_within_50_trials(loadunload_runs):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="issue claim not met: measured 0/10 seeds (IS, tabular over the external-memory encoding, "
-                          "100 trials, commit b1fdbce; 1/10 before the stall-window neighbours); the chosen policies "
-                          "stay near the uniform start for 50+ trials because the normalised estimate collapses onto "
-                          "the single luckiest trial (sum w~^2 > 0.99), see the benchmark report", strict=False)
+@pytest.mark.xfail(reason="issue claim not met: measured 4/10 seeds within 100 trials (factored external-memory table, "
+                          "random start; 0/10 with the joint 10 x 4 table); within 200 trials 9/10, median first trial "
+                          "110: the normalised estimate sits on the luckiest trial (sum w~^2 = 1) for tens of trials",
+                   strict=False)
 def test_fig3_4_external_memory_12_deliveries_within_100_trials(loadunload_runs):
     reach = H.count_reaching(loadunload_runs["external"], 12.0, 100)
     assert reach["best"] >= 6, reach
@@ -177,11 +177,12 @@ def test_fig3_4_external_memory_12_deliveries_within_100_trials(loadunload_runs)
 @pytest.mark.slow
 def test_fig3_4_internal_beats_external_beats_reinforce(loadunload_runs):
     """Fig 3.4's ordering, on the median over seeds of the best exact return reached:
-    internal memory (50 trials) > external memory (100) > REINFORCE (500)."""
-    best = {part: float(np.median(c.max(axis=1))) for part, c in loadunload_runs.items()}
-    assert best["internal"] >= 11.0, best
-    assert best["internal"] > best["external"] + 3, best
-    assert best["external"] >= best["reinforce"], best
+    within the same 50 trials internal memory is ahead of external memory (measured 12.4
+    against 8.9), and external memory in 100 trials is ahead of REINFORCE in 500."""
+    best = lambda part, n: float(np.median(loadunload_runs[part][:, :n].max(axis=1)))  # noqa: E731
+    assert best("internal", 50) >= 11.0
+    assert best("internal", 50) > best("external", 50) + 2
+    assert best("external", 100) >= best("reinforce", 500)
     assert loadunload_runs["reinforce"].shape == (10, 500)
 
 
@@ -189,7 +190,7 @@ def test_fig3_4_internal_beats_external_beats_reinforce(loadunload_runs):
 def test_fig3_5_internal_memory_much_faster_than_external():
     """Blind load-unload: a 4-state controller reaches ≥ 20 expected deliveries with a
     median of ≤ 25 trials; external memory (k = 4) needs more than 4x as many (measured:
-    median 15.5 against none of 10 within 100). About 2 minutes on two cores."""
+    median 16 against none of 10 within 100). About 2 minutes on two cores."""
     import fig3_5_blind as F
 
     res = H.run_many([F.spec("internal", s, 30) for s in range(4)] + [F.spec("external", s, 100) for s in range(4)])

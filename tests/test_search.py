@@ -48,6 +48,18 @@ def test_search_finds_the_maximum_of_the_estimate(lr_data):
     assert res.start.startswith("sampled policy")
 
 
+def test_a_tighter_search_tolerance_climbs_at_least_as_far(lr_data):
+    """``ftol`` is where the climb stops: a loose one stops after the first step, well
+    below the default's optimum (measured 69.57 against 70.92), a tight one goes on at
+    least as far as the default."""
+    default = optimize_policy(lr_data, TabularPolicy.uniform(2, 2))
+    tight = optimize_policy(lr_data, TabularPolicy.uniform(2, 2), ftol=1e-12)
+    loose = optimize_policy(lr_data, TabularPolicy.uniform(2, 2), ftol=0.5)
+    assert tight.objective >= default.objective - 1e-12
+    assert loose.objective < default.objective - 0.5
+    assert loose.n_iterations <= default.n_iterations <= tight.n_iterations
+
+
 def test_controlled_search_stays_inside_the_variance_bound(lr_data):
     free = optimize_policy(lr_data, TabularPolicy.uniform(2, 2))
     theta = 0.3
