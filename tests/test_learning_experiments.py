@@ -177,8 +177,8 @@ def test_fig3_4_external_memory_12_deliveries_within_100_trials(loadunload_runs)
 @pytest.mark.slow
 def test_fig3_4_internal_beats_external_beats_reinforce(loadunload_runs):
     """Fig 3.4's ordering, on the median over seeds of the best exact return reached:
-    within the same 50 trials internal memory is ahead of external memory (measured 12.4
-    against 8.9), and external memory in 100 trials is ahead of REINFORCE in 500."""
+    within the same 50 trials internal memory is ahead of external memory (measured 12.8
+    against 5.6), and external memory in 100 trials (12.0) is ahead of REINFORCE in 500 (4.0)."""
     best = lambda part, n: float(np.median(loadunload_runs[part][:, :n].max(axis=1)))  # noqa: E731
     assert best("internal", 50) >= 11.0
     assert best("internal", 50) > best("external", 50) + 2
