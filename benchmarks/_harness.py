@@ -102,7 +102,9 @@ def _init_policy(spec: RunSpec, template, sampler):
         c = float(spec.init.split(":", 1)[1])
         return FSCPolicy.random(template.n_observations, template.n_actions, template.n_memory,
                                 np.random.default_rng(spec.seed), concentration=c)
-    if spec.init == "random" or (spec.init == "cli" and (spec.explore == "random" or spec.policy_class in ("fsc", "factored"))):
+    from isreplay.api import MEMORY_CLASSES
+
+    if spec.init == "random" or (spec.init == "cli" and (spec.explore == "random" or spec.policy_class in MEMORY_CLASSES)):
         return sampler(np.random.default_rng(spec.seed))
     return None
 
