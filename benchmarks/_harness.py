@@ -65,6 +65,7 @@ class RunSpec:
     explore: str = "greedy"
     init: str = "cli"
     theta: float | None = None
+    search_tol: float | None = None  # the greedy search's relative tolerance (None: search.SEARCH_FTOL)
     reinforce: tuple[tuple[str, Any], ...] = ()  # step_size, step_decay, baseline, floor
     checkpoints: tuple[int, ...] = ()
     checkpoint_estimators: tuple[bool, ...] = ()  # normalized flags; default (normalized,)
@@ -114,7 +115,7 @@ def run_one(spec: RunSpec) -> RunResult:
     from isreplay.api import policy_template, store_info_for_env
     from isreplay.exact import exact_returns
     from isreplay.learn import learn, reinforce
-    from isreplay.search import ConvergenceWarning, optimize_policy
+    from isreplay.search import SEARCH_FTOL, ConvergenceWarning, optimize_policy
     from isreplay.store import Store
 
     t0 = time.perf_counter()
@@ -134,6 +135,7 @@ def run_one(spec: RunSpec) -> RunResult:
         estimators = (spec.normalized,)  # the greedy runs' own estimator
     ckpt: dict[str, dict[int, float]] = {("normalized" if e else "unnormalized"): {} for e in estimators}
     iterations = []
+    tol = SEARCH_FTOL if spec.search_tol is None else spec.search_tol
     with tempfile.TemporaryDirectory(prefix="isreplay-bench-") as tmp:
         store = Store.create(Path(tmp) / "store", store_info_for_env(env, spec.env_id, None, spec.external_memory))
         template, sampler = policy_template(spec.policy_class, store.info, spec.memory_states, spec.features)
@@ -149,14 +151,14 @@ def run_one(spec: RunSpec) -> RunResult:
                 stops = [spec.n_trials]
             for n in stops:
                 res = learn(env, store, template, n, normalized=spec.normalized, theta_max=spec.theta, seed=spec.seed,
-                            explore=spec.explore, init=init, random_policy=sampler)
+                            explore=spec.explore, init=init, random_policy=sampler, search_tol=tol)
                 iterations.extend(res.iterations)
                 if n in spec.checkpoints and (spec.explore == "random" or n == spec.n_trials):
                     data = store.load()
                     for e in estimators:
                         with warnings.catch_warnings():
                             warnings.simplefilter("ignore", ConvergenceWarning)
-                            opt = optimize_policy(data, template, normalized=e, theta_max=spec.theta)
+                            opt = optimize_policy(data, template, normalized=e, theta_max=spec.theta, ftol=tol)
                         ckpt["normalized" if e else "unnormalized"][n] = exact(opt.policy)
         else:
             raise ValueError(f"unknown learner {spec.learner!r}")
@@ -345,7 +347,9 @@ def to_jsonable(x: Any) -> Any:
         return to_jsonable(x.tolist())
     if isinstance(x, (np.floating, float)):
         v = float(x)
-        return None if not math.isfinite(v) else round(v, 6)
+        if not math.isfinite(v):
+            return None
+        return round(v, 6) if v == 0 or abs(v) >= 1e-3 else float(f"{v:.6g}")  # small values keep 6 digits
     if isinstance(x, np.integer):
         return int(x)
     return x

@@ -25,7 +25,11 @@ trials 1..n, and the policy used at trial n.
 
     python benchmarks/fig3_4_loadunload.py [--runs 10] [--parts reinforce,external,internal]
         [--trials-reinforce 500] [--trials-external 100] [--trials-internal 50]
-        [--reinforce-grid] [--out DIR] [--json]
+        [--reinforce-grid] [--search-tol TOL] [--out DIR] [--json]
+
+``--search-tol`` sets both IS learners' search tolerance (default: the library's,
+``search.SEARCH_FTOL`` = 1e-6). A tighter one trades the two readings of "within n"
+against each other for external memory (figures in the comment above ``spec``).
 """
 
 from __future__ import annotations
@@ -57,21 +61,36 @@ REINFORCE_GRID = [
 
 PARTS = ("reinforce", "external", "internal")
 
+# What ``--search-tol`` did (seeds 0..9 unless stated; runs reaching ≥ 12, best policy
+# used within the part's trials / the policy used at its last trial; median exact
+# return at the last trial):
+#
+# * external memory, 1e-6 (default): 4/10, 2/10, median 11.63 at trial 100;
+#   held-out seeds 100..139: 12/40 best-so-far.
+# * external memory, 1e-12: 6/10, 0/10, median 3.50; held-out seeds 100..139: 14/40.
+#   The tighter climb commits further to the best trial while it alone carries the
+#   weight (Σ w̃² ≈ 1), so it finds a ≥ 12 policy more often, but it then also leaves the
+#   well-supported good policies for regions where one high-return trial dominates:
+#   the policies used stop converging. Not adopted.
+# * internal memory, 1e-12: 5/10 within 50 (default 8/10); held-out seeds 100..119:
+#   13/20 for both.
+
 
 def _rf_key(kw: dict) -> str:
     return f"step_size={kw['step_size']:g} step_decay={kw['step_decay']:g} baseline={kw['baseline']}"
 
 
-def spec(part: str, seed: int, trials: int, rf: dict | None = None) -> H.RunSpec:
+def spec(part: str, seed: int, trials: int, rf: dict | None = None, search_tol: float | None = None) -> H.RunSpec:
     if part == "reinforce":
         return H.RunSpec(ENV, "factored", trials, seed, learner="reinforce", external_memory=2, init="uniform",
                          reinforce=tuple(sorted((rf or REINFORCE_DEFAULT).items())),
                          label=f"REINFORCE, external memory ({_rf_key(rf or REINFORCE_DEFAULT)})")
     if part == "external":
-        return H.RunSpec(ENV, "factored", trials, seed, external_memory=2, init="random",
+        return H.RunSpec(ENV, "factored", trials, seed, external_memory=2, init="random", search_tol=search_tol,
                          label="IS, external memory")
     if part == "internal":
-        return H.RunSpec(ENV, "fsc", trials, seed, memory_states=2, init="random", label="IS, internal memory")
+        return H.RunSpec(ENV, "fsc", trials, seed, memory_states=2, init="random", search_tol=search_tol,
+                         label="IS, internal memory")
     raise ValueError(part)
 
 
@@ -85,6 +104,8 @@ def main(argv=None) -> int:
     p.add_argument("--reinforce-grid", action="store_true",
                    help=f"first run REINFORCE with each of {len(REINFORCE_GRID)} settings and use the best")
     p.add_argument("--grid-runs", type=int, default=None, help="seeds per grid setting (default --runs)")
+    p.add_argument("--search-tol", type=float, default=None,
+                   help="the IS learners' search tolerance (default: search.SEARCH_FTOL)")
     args = p.parse_args(argv)
     parts = [s.strip() for s in args.parts.split(",") if s.strip()]
     bad = [s for s in parts if s not in PARTS]
@@ -113,7 +134,9 @@ def main(argv=None) -> int:
                       f"{d['runs_reaching']['best']}/{d['runs_reaching']['runs']}",
                       f"{d['runs_reaching']['at']}/{d['runs_reaching']['runs']}"] for d in grid_report]
 
-    specs = [spec(part, s, trials[part], rf) for part in parts for s in range(args.runs)]
+    if args.search_tol is not None and not 0.0 < args.search_tol < 1.0:
+        p.error("--search-tol must be in (0, 1)")
+    specs = [spec(part, s, trials[part], rf, args.search_tol) for part in parts for s in range(args.runs)]
     results = H.run_many(specs, args.workers)
     wall = time.perf_counter() - t0
     by = {part: [r for r in results if r.spec.label == spec(part, 0, 1, rf).label] for part in parts}
@@ -138,7 +161,7 @@ def main(argv=None) -> int:
                          "expected deliveries")
     report = {
         "figure": "3.4", "env": ENV, "runs": args.runs, "trials": trials, "optimum": OPTIMUM, "target": TARGET,
-        "wall_seconds": wall, "reinforce_setting": rf, "reinforce_grid": grid_report,
+        "wall_seconds": wall, "reinforce_setting": rf, "reinforce_grid": grid_report, "search_tol": args.search_tol,
         "run_seconds": {part: [r.seconds for r in rs] for part, rs in by.items()},
         "at_trials": {labels[part]: H.summary_at(curves[labels[part]], _checkpoints(trials[part])) for part in parts},
         "claims": {part: {**claims[part], "required": need[part][0], "claim": need[part][1]} for part in parts},

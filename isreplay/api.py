@@ -228,6 +228,7 @@ def optimize_store(
     weights: Sequence[float] | None = None,
     beta: Sequence[float] | None = None,
     out: str | Path | None = None,
+    search_tol: float | None = None,
 ):
     """Search on the estimate from every trial in ``store``.
 
@@ -245,7 +246,7 @@ def optimize_store(
     template, _ = policy_template(policy_class, s.info, memory_states, features)
     choose = PolicyChooser(s.info, template, maximize=maximize, theta=theta, normalized=normalized,
                           floor=DEFAULT_FLOOR if floor is None else floor, constraints=constraints,
-                          method=method, weights=weights, beta=beta)
+                          method=method, weights=weights, beta=beta, search_tol=search_tol)
     result = choose.run(data)
     if data._log_density is not None:
         s.save_cache(data)
@@ -258,9 +259,14 @@ class PolicyChooser:
     """The next-policy rule of ``optimize`` and ``learn``: one source, bounded, or several."""
 
     def __init__(self, info: StoreInfo, template: Policy, *, maximize=None, theta=None, normalized=True,
-                 floor=None, constraints=(), method=None, weights=None, beta=None):
+                 floor=None, constraints=(), method=None, weights=None, beta=None, search_tol=None):
         from isreplay.multi import Bound
         from isreplay.policies import DEFAULT_FLOOR
+        from isreplay.search import SEARCH_FTOL
+
+        if search_tol is not None and not (0.0 < search_tol < 1.0):
+            raise PolicyError(f"--search-tol must be in (0, 1), got {search_tol:g}")
+        self.search_tol = SEARCH_FTOL if search_tol is None else float(search_tol)
 
         self.template, self.theta, self.normalized = template, theta, normalized
         self.floor = DEFAULT_FLOOR if floor is None else floor
@@ -301,7 +307,7 @@ class PolicyChooser:
 
         if self.simple:
             return optimize_policy(data, self.template, source=self.source, normalized=self.normalized,
-                                   theta_max=self.theta, floor=self.floor)
+                                   theta_max=self.theta, floor=self.floor, ftol=self.search_tol)
         return choose_policy(data, self.template, method=self.method, maximize=self.source, weights=self.weights,
                              beta=self.beta, bounds=self.bounds, normalized=self.normalized, theta_max=self.theta,
                              floor=self.floor)
@@ -363,11 +369,14 @@ def learn_in_env(
     beta: Sequence[float] | None = None,
     reinforce_options: dict | None = None,
     stall_window: int | None = None,
+    search_tol: float | None = None,
 ):
     """The live loop: optimise on the store, run one trial, append, repeat (``isreplay learn``).
 
     ``stall_window``: see :func:`isreplay.learn.learn` (default
-    :data:`isreplay.learn.STALL_WINDOW`; 0 disables neighbour trials).
+    :data:`isreplay.learn.STALL_WINDOW`; 0 disables neighbour trials). ``search_tol``:
+    the greedy search's relative stopping tolerance (default
+    :data:`isreplay.search.SEARCH_FTOL`).
     """
     from isreplay.learn import STALL_WINDOW, learn, reinforce
     from isreplay.policies import save_policy
@@ -377,7 +386,8 @@ def learn_in_env(
     info = store_info_for_env(env, env_id, env_kwargs, external_memory)
     template, sampler = policy_template(policy_class, info, memory_states, features)  # checked before any store is made
     chooser = PolicyChooser(info, template, maximize=maximize, theta=theta, normalized=normalized, floor=floor,
-                           constraints=constraints, method=method, weights=weights, beta=beta)
+                           constraints=constraints, method=method, weights=weights, beta=beta,
+                           search_tol=search_tol)
     init_policy = None
     if init is not None:
         init_policy = _policy_arg(init, info.default_features)
@@ -400,7 +410,8 @@ def learn_in_env(
                        explore=explore, init=init_policy, random_policy=sampler, until_stable=until_stable,
                        progress=progress, choose=None if chooser.simple else chooser, floor=chooser.floor,
                        flat_sources=chooser.driving_sources,
-                       stall_window=STALL_WINDOW if stall_window is None else stall_window)
+                       stall_window=STALL_WINDOW if stall_window is None else stall_window,
+                       search_tol=chooser.search_tol)
     if out is not None and result.best is not None:
         save_policy(result.best, out)
     return result, s.info.sources

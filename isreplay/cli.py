@@ -254,6 +254,7 @@ WeightsOpt = Annotated[Optional[str], typer.Option("--weights", help="Source wei
 AlphaOpt = Annotated[Optional[str], typer.Option("--alpha", help="Joint maximisation: starting-mixture weights α (comma-separated).")]
 BetaOpt = Annotated[Optional[str], typer.Option("--beta", help="Joint maximisation: climbing weights β (comma-separated; default α).")]
 FloorOpt = Annotated[Optional[float], typer.Option("--floor", min=0.0, max=0.5, help="Smallest probability search may use (default 1e-3).")]
+SearchTolOpt = Annotated[Optional[float], typer.Option("--search-tol", help="One-source greedy search: stop climbing when a step gains less than this fraction of the estimate (default 1e-6).")]
 
 
 def _floats(text: str | None, name: str) -> list[float] | None:
@@ -306,6 +307,7 @@ def optimize(
     alpha: AlphaOpt = None,
     beta: BetaOpt = None,
     floor: FloorOpt = None,
+    search_tol: SearchTolOpt = None,
     as_json: JsonFlag = False,
 ) -> None:
     """Find the policy of a class that maximises the estimate (greedy search, thesis §2.6; ch. 4 with several sources)."""
@@ -314,7 +316,7 @@ def optimize(
     m, w, b = _method_args(method, joint, weights, alpha, beta)
     result = optimize_store(store, policy_class.value, memory_states=memory_states, features=features, maximize=maximize,
                             theta=theta, normalized=estimator is EstimatorName.normalized, out=out, floor=floor,
-                            constraints=constraint or (), method=m, weights=w, beta=b)
+                            constraints=constraint or (), method=m, weights=w, beta=b, search_tol=search_tol)
     d = result.to_dict()
     d["out"] = str(out)
     if d.get("feasible") is False:
@@ -353,6 +355,7 @@ def learn(
     alpha: AlphaOpt = None,
     beta: BetaOpt = None,
     floor: FloorOpt = None,
+    search_tol: SearchTolOpt = None,
     step_size: Annotated[float, typer.Option("--step-size", min=0.0, help="REINFORCE: initial step size α₀.")] = 0.01,
     step_decay: Annotated[float, typer.Option("--step-decay", min=0.0, help="REINFORCE: α_t = α₀ / (1 + decay·t).")] = 0.0,
     baseline: Annotated[Optional[float], typer.Option("--baseline", min=0.0, max=1.0, help="REINFORCE: decay of the moving-average return baseline (omit with --no-baseline).")] = 0.9,
@@ -378,7 +381,7 @@ def learn(
             env_kwargs=_parse_env_kwargs(env_kwargs), external_memory=external_memory, out=out, progress=progress,
             floor=floor, constraints=constraint or (), method=m, weights=w, beta=b,
             reinforce_options={"step_size": step_size, "step_decay": step_decay, "baseline": None if no_baseline else baseline},
-            stall_window=stall_window,
+            stall_window=stall_window, search_tol=search_tol,
         )
     except KeyboardInterrupt:
         typer.echo(f"isreplay: interrupted; every finished trial is in {store}; run the same command to continue", err=True)

@@ -25,7 +25,7 @@ from isreplay.data import Trial, TrialBatch
 from isreplay.errors import IsReplayError
 from isreplay.estimators import ReplayData, behaviour_log_likelihoods, logsumexp_rows
 from isreplay.policies import DEFAULT_FLOOR, Policy
-from isreplay.search import ConvergenceWarning, optimize_policy, sampled_value
+from isreplay.search import SEARCH_FTOL, ConvergenceWarning, optimize_policy, sampled_value
 from isreplay.simulate import run_trial
 from isreplay.store import Store, policy_id_for
 
@@ -225,6 +225,7 @@ def learn(
     floor: float = DEFAULT_FLOOR,
     flat_sources: list[int] | None = None,
     stall_window: int | None = STALL_WINDOW,
+    search_tol: float = SEARCH_FTOL,
 ) -> LearnResult:
     """Run the importance-sampling learning loop until ``store`` holds ``n_trials`` trials.
 
@@ -249,6 +250,8 @@ def learn(
         an 11-delivery controller in load-unload). The next trial then runs a
         :func:`neighbour` of the greedy choice (one distribution moved to another
         vertex), recorded as ``Iteration.explored``. ``None`` or 0 disables it.
+      search_tol: the single-source search's relative stopping tolerance
+        (:data:`isreplay.search.SEARCH_FTOL`; ``ftol`` of :func:`optimize_policy`).
     """
     data = store.load()
     inc = IncrementalReplay(data)
@@ -281,7 +284,7 @@ def learn(
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ConvergenceWarning)
                 res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max,
-                                      sampled_values=values, floor=floor)
+                                      sampled_values=values, floor=floor, ftol=search_tol)
             policy, conv = res.policy, res.converged
             s = res.estimate.sources[d.batch.sources[source]]
             est, ssq = s.value, s.sum_sq_weights
@@ -312,7 +315,8 @@ def learn(
             return result
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
-            res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max, floor=floor)
+            res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max, floor=floor,
+                                  ftol=search_tol)
         result.best = res.policy
         result.best_estimate = res.estimate.sources[d.batch.sources[source]].value
     return result

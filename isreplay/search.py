@@ -31,11 +31,15 @@ from isreplay.policies.base import DEFAULT_FLOOR, Constraints, Policy
 GOLDEN = (math.sqrt(5) - 1) / 2  # 0.618...
 
 #: Relative tolerance at which the greedy policy search stops climbing (the gain per
-#: conjugate-gradient step below ``SEARCH_FTOL · |estimate|``). Climbing further, to
-#: 1e-9, lets the chosen policy commit harder to the best trial: external-memory
-#: load-unload then reached 12 deliveries within 100 trials in 18 of 40 runs against 7
-#: of 40, but internal memory fell to 7 of 10 on its seeds and the fig 4.3 joint run
-#: on seed 0 to (15.3, 20.4), so the default stays here.
+#: conjugate-gradient step below ``SEARCH_FTOL · |estimate|``; ``optimize_policy(ftol=…)``,
+#: ``learn(search_tol=…)``, ``--search-tol``). Climbing further lets the chosen policy
+#: commit harder to the best trial while that trial carries all the weight. With
+#: external memory on load-unload (benchmarks/fig3_4_loadunload.py --search-tol 1e-12)
+#: that reaches 12 deliveries within 100 trials in 6 of 10 runs against 4, but none
+#: still uses such a policy at trial 100 (2 of 10 at 1e-6): the climb also leaves
+#: well-supported good policies for regions one high-return trial dominates. Internal
+#: memory does no better (5/10 within 50 against 8/10), and the fig 4.3 joint run on
+#: seed 0 fell to (15.3, 20.4) at 1e-9, so the default stays here.
 SEARCH_FTOL = 1e-6
 
 

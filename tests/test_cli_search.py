@@ -52,6 +52,28 @@ def test_optimize_bad_usage(capsys, store, tmp_path):
     assert code == 1 and "unknown source" in err
 
 
+def test_search_tol_reaches_the_search(capsys, store, tmp_path):
+    """``--search-tol`` is the search's stopping tolerance (``optimize_policy(ftol=…)``):
+    a loose one stops after the first step, below the default's optimum; a value outside
+    (0, 1) is a one-line error, and ``learn`` rejects it before it makes a store."""
+    out = tmp_path / "b.json"
+    code, stdout, err = run(capsys, "optimize", store, "--policy-class", "tabular", "--out", out, "--json")
+    assert code == 0, err
+    default = json.loads(stdout)
+    code, stdout, err = run(capsys, "optimize", store, "--policy-class", "tabular", "--search-tol", "0.5", "--out", out, "--json")
+    assert code == 0, err
+    loose = json.loads(stdout)
+    assert loose["n_iterations"] < default["n_iterations"]
+    assert loose["sources"]["reward"]["value"] < default["sources"]["reward"]["value"] - 1.0
+    for bad in ("0", "1", "-1e-6"):
+        code, _, err = run(capsys, "optimize", store, "--policy-class", "tabular", "--search-tol", bad, "--out", out)
+        assert code == 1 and len(err.strip().splitlines()) == 1 and "--search-tol" in err
+    s = tmp_path / "never"
+    code, _, err = run(capsys, "learn", "isreplay/LeftRight-v0", "--store", s, "--policy-class", "tabular", "--trials", "2",
+                       "--search-tol", "0")
+    assert code == 1 and "--search-tol" in err and not s.exists()
+
+
 def test_learn_evaluate_and_exact_agree(capsys, tmp_path):
     s, best = tmp_path / "s", tmp_path / "best.json"
     code, stdout, err = run(capsys, "learn", "isreplay/LoadUnload-v0", "--store", s, "--policy-class", "fsc", "--memory-states", "2",

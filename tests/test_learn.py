@@ -78,6 +78,27 @@ def test_a_flat_estimate_makes_the_loop_explore(tmp_path):
     assert r.iterations[1].estimate is None  # explored, not optimised
 
 
+def test_search_tol_is_the_loops_search_tolerance(tmp_path):
+    """``learn(search_tol=…)`` is the tolerance of each iteration's search: the third
+    policy is the direct ``optimize_policy(ftol=…)`` optimum of the first two trials,
+    and a loose and a tight tolerance choose different policies."""
+    from isreplay.search import optimize_policy
+
+    env = make_env(LR)
+    chosen = {}
+    for tol in (0.5, 1e-9):
+        store = Store.create(tmp_path / f"s{tol:g}", store_info_for_env(env, LR, {}, None))
+        sampler = lambda g: TabularPolicy.random(2, 2, g)  # noqa: E731
+        learn(env, store, TabularPolicy.uniform(2, 2), 2, seed=4, random_policy=sampler)
+        data = store.load()
+        r = learn(env, store, TabularPolicy.uniform(2, 2), 3, seed=4, search_tol=tol, random_policy=sampler)
+        assert r.iterations[0].estimate is not None  # optimised, not explored
+        want = optimize_policy(data, TabularPolicy.uniform(2, 2), ftol=tol).policy
+        np.testing.assert_allclose(r.iterations[0].policy.params, want.params, atol=1e-12)
+        chosen[tol] = r.iterations[0].policy.params
+    assert not np.allclose(chosen[0.5], chosen[1e-9], atol=1e-3)
+
+
 def test_learn_continues_where_it_stopped(tmp_path):
     env = make_env(LR)
     store = _store(tmp_path, env)

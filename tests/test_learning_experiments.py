@@ -167,7 +167,8 @@ def test_fig3_4_internal_memory_12_deliveries_within_50_trials(loadunload_runs):
 @pytest.mark.slow
 @pytest.mark.xfail(reason="issue claim not met: measured 4/10 seeds within 100 trials (factored external-memory table, "
                           "random start; 0/10 with the joint 10 x 4 table); within 200 trials 9/10, median first trial "
-                          "110: the normalised estimate sits on the luckiest trial (sum w~^2 = 1) for tens of trials",
+                          "110: the normalised estimate sits on the luckiest trial (sum w~^2 = 1) for tens of trials; "
+                          "--search-tol 1e-12 reaches 6/10 but none stays (0/10 at trial 100, median 3.5)",
                    strict=False)
 def test_fig3_4_external_memory_12_deliveries_within_100_trials(loadunload_runs):
     reach = H.count_reaching(loadunload_runs["external"], 12.0, 100)
