@@ -289,6 +289,8 @@ class PolicyChooser:
                 raise PolicyError(f"--beta needs {len(info.sources)} numbers, got {len(beta)}")
             self.source = 0
         self.sources = info.sources
+        if search_tol is not None and not self.simple:
+            raise PolicyError("--search-tol applies to one-source search (no --constraint, --method or --weights)")
 
     @property
     def driving_sources(self) -> list[int]:
