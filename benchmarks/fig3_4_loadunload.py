@@ -107,6 +107,8 @@ def main(argv=None) -> int:
     p.add_argument("--search-tol", type=float, default=None,
                    help="the IS learners' search tolerance (default: search.SEARCH_FTOL)")
     args = p.parse_args(argv)
+    if args.search_tol is not None and not 0.0 < args.search_tol < 1.0:
+        p.error("--search-tol must be in (0, 1)")  # before any run (the REINFORCE grid included)
     parts = [s.strip() for s in args.parts.split(",") if s.strip()]
     bad = [s for s in parts if s not in PARTS]
     if bad:
@@ -134,8 +136,6 @@ def main(argv=None) -> int:
                       f"{d['runs_reaching']['best']}/{d['runs_reaching']['runs']}",
                       f"{d['runs_reaching']['at']}/{d['runs_reaching']['runs']}"] for d in grid_report]
 
-    if args.search_tol is not None and not 0.0 < args.search_tol < 1.0:
-        p.error("--search-tol must be in (0, 1)")
     specs = [spec(part, s, trials[part], rf, args.search_tol) for part in parts for s in range(args.runs)]
     results = H.run_many(specs, args.workers)
     wall = time.perf_counter() - t0

@@ -402,6 +402,8 @@ def learn_in_env(
         raise PolicyError(f"unknown learner {learner!r} (is or reinforce)")
     if learner == "reinforce" and not chooser.simple:
         raise PolicyError("--learner reinforce maximises one source; it takes no constraints or weights")
+    if learner == "reinforce" and search_tol is not None:
+        raise PolicyError("--learner reinforce does no policy search; it takes no --search-tol")
     s = Store.create(store, info)  # every option is checked: only now is a store made
     source = chooser.source
     if learner == "reinforce":

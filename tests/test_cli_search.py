@@ -76,6 +76,9 @@ def test_search_tol_reaches_the_search(capsys, store, tmp_path):
     code, _, err = run(capsys, "learn", "isreplay/Cooperate-v0", "--store", s, "--policy-class", "tabular", "--trials", "2",
                        "--joint", "--weights", "0.5,0.5", "--search-tol", "1e-9")
     assert code == 1 and "one-source" in err and len(err.strip().splitlines()) == 1 and not s.exists()
+    code, _, err = run(capsys, "learn", "isreplay/LeftRight-v0", "--store", s, "--policy-class", "tabular", "--trials", "2",
+                       "--learner", "reinforce", "--search-tol", "1e-9")
+    assert code == 1 and "reinforce" in err and len(err.strip().splitlines()) == 1 and not s.exists()
 
 
 def test_learn_evaluate_and_exact_agree(capsys, tmp_path):
