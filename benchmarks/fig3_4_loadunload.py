@@ -65,9 +65,11 @@ PARTS = ("reinforce", "external", "internal")
 # used within the part's trials / the policy used at its last trial; median exact
 # return at the last trial):
 #
-# * external memory, 1e-6 (default): 4/10, 2/10, median 11.63 at trial 100;
+# * external memory, 1e-6 (default): 4/10, 2/10, median 6.25 at trial 100;
 #   held-out seeds 100..139: 12/40 best-so-far.
-# * external memory, 1e-12: 6/10, 0/10, median 3.50; held-out seeds 100..139: 14/40.
+# * external memory, 1e-12: 3/10, 0/10, median 4.28; held-out seeds 100..139: 17/40.
+#   (With the neighbour trials before they were tried once each and could move a
+#   whole observation's decision: 6/10, 0/10, median 3.50; 14/40 held out.)
 #   The tighter climb commits further to the best trial while it alone carries the
 #   weight (Σ w̃² ≈ 1), so it finds a ≥ 12 policy more often, but it then also leaves the
 #   well-supported good policies for regions where one high-return trial dominates:

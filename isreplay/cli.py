@@ -345,7 +345,7 @@ def learn(
     init: Annotated[Optional[Path], typer.Option("--init", help="First policy (default: uniform; random for fsc and factored).")] = None,
     learner: Annotated[Learner, typer.Option("--learner", help="is: importance sampling; reinforce: Williams' REINFORCE baseline.")] = Learner.is_,
     until_stable: Annotated[bool, typer.Option("--until-stable", help="Stop early by the rule of thesis §5.2.3 (20 stable trials).")] = False,
-    stall_window: Annotated[int, typer.Option("--stall-window", min=0, help="Greedy, one source: after N trials in a row that returned exactly the estimate (the best stored return), run a neighbour of the greedy policy (one distribution moved to another vertex); 0 disables.")] = 2,
+    stall_window: Annotated[int, typer.Option("--stall-window", min=0, help="Greedy, one source: after N trials in a row that returned exactly the estimate (the best stored return), run a neighbour of the greedy policy not tried before (one decision, e.g. a table row or, for a factored table, one observation's joint action, moved to another vertex; single changes first); 0 disables.")] = 2,
     env_kwargs: EnvKwargs = None,
     external_memory: ExternalMemoryOpt = None,
     constraint: ConstraintOpt = None,

@@ -15,6 +15,7 @@ whenever the store doubles, which keeps their cost O(n) per iteration amortised.
 
 from __future__ import annotations
 
+import itertools
 import warnings
 from dataclasses import dataclass, field
 from typing import Callable, Literal
@@ -98,6 +99,12 @@ def _flat(data: ReplayData, sources: list[int]) -> bool:
     return bool(len(r) and np.all(r == r[0]))
 
 
+#: A stored policy within this distance (in every parameter) of a neighbour of the greedy
+#: choice counts as that neighbour already tried (the greedy choice itself moves by
+#: small amounts between iterations).
+NEIGHBOUR_TOL = 0.05
+
+
 def _stalled(data: ReplayData, source: int, estimate: float | None, window: int) -> bool:
     """The last ``window`` trials all returned exactly the chosen policy's estimate, and
     that is the best stored return: the estimate is flat where the search ends and the
@@ -110,21 +117,57 @@ def _stalled(data: ReplayData, source: int, estimate: float | None, window: int)
                 and last[0] >= r.max())
 
 
-def neighbour(policy: Policy, rng: np.random.Generator, floor: float = DEFAULT_FLOOR) -> Policy:
-    """``policy`` with one of its probability distributions, drawn at random, moved to
-    another vertex of its (floored) simplex: the most likely entry gives way to another
-    one. Policies without a simplex of two or more entries (Boltzmann weights) are
-    returned unchanged."""
-    blocks = [(s, e) for s, e in policy.constraints(floor).blocks if e - s >= 2]
-    if not blocks:
-        return policy
+def _neighbours(policy: Policy, floor: float) -> list[tuple[int, Policy]]:
+    """(distributions moved, neighbour) for every neighbour, fewest moved first."""
+    c = policy.constraints(floor)
     theta = np.array(policy.params, dtype=float)
-    s, e = blocks[int(rng.integers(len(blocks)))]
-    top = int(np.argmax(theta[s:e]))
-    pick = int(rng.choice([k for k in range(e - s) if k != top]))
-    theta[s:e] = floor
-    theta[s + pick] = 1.0 - floor * (e - s - 1)
-    return policy.with_params(theta)
+    out = []
+    for decision in policy.decisions():
+        blocks = [c.blocks[b] for b in decision if c.blocks[b][1] - c.blocks[b][0] >= 2]
+        if not blocks:
+            continue
+        tops = tuple(int(np.argmax(theta[s:e])) for s, e in blocks)
+        for choice in itertools.product(*[range(e - s) for s, e in blocks]):
+            moved = sum(k != top for k, top in zip(choice, tops))
+            if moved == 0:
+                continue
+            t = theta.copy()
+            for (s, e), k in zip(blocks, choice):
+                t[s:e] = floor
+                t[s + k] = 1.0 - floor * (e - s - 1)
+            out.append((moved, policy.with_params(t)))
+    out.sort(key=lambda m: m[0])  # stable: decisions keep their order within a count
+    return out
+
+
+def neighbours(policy: Policy, floor: float = DEFAULT_FLOOR) -> list[Policy]:
+    """Every policy that differs from ``policy`` in one decision
+    (:meth:`~isreplay.policies.Policy.decisions`: a table's row; for a factored table,
+    one observation's joint action), moved to another vertex: each distribution of the
+    decision puts 1 − floor·(k − 1) on one entry, and the entries chosen are not all
+    ``policy``'s most likely ones. Ordered by how many distributions change their most
+    likely entry (one first). Distributions of fewer than two entries cannot move;
+    Boltzmann weights (no simplex) have no neighbours."""
+    return [p for _, p in _neighbours(policy, floor)]
+
+
+def untried_neighbours(data: ReplayData, policy: Policy, floor: float = DEFAULT_FLOOR) -> list[Policy]:
+    """The :func:`neighbours` of ``policy`` that no stored behaviour policy matches
+    (within :data:`NEIGHBOUR_TOL` in every parameter), of those the ones that move the
+    fewest distributions: all single moves are tried before any double one."""
+    nbs = _neighbours(policy, floor)
+    if not nbs:
+        return []
+    stored = [p.params for p in data.policies
+              if p is not None and type(p) is type(policy) and p.n_params == policy.n_params]
+    tried = np.zeros(len(nbs), dtype=bool)
+    if stored:
+        targets, seen = np.array([q.params for _, q in nbs]), np.array(stored)
+        for start in range(0, len(seen), 1024):  # [neighbours, chunk, d] at a time
+            chunk = seen[start:start + 1024]
+            tried |= (np.abs(targets[:, None, :] - chunk[None, :, :]).max(axis=2) <= NEIGHBOUR_TOL).any(axis=1)
+    left = [(m, q) for (m, q), t in zip(nbs, tried) if not t]
+    return [q for m, q in left if m == left[0][0]] if left else []
 
 
 def _concat(a: TrialBatch, b: TrialBatch) -> TrialBatch:
@@ -247,9 +290,12 @@ def learn(
         stored return, the normalised estimate (which cannot exceed the best observed
         return) is flat around the choice and the greedy policy would repeat those
         trials; in deterministic worlds the loop then sits on a local optimum (e.g.
-        an 11-delivery controller in load-unload). The next trial then runs a
-        :func:`neighbour` of the greedy choice (one distribution moved to another
-        vertex), recorded as ``Iteration.explored``. ``None`` or 0 disables it.
+        an 11-delivery controller in load-unload). The next trial then runs one of the
+        greedy choice's :func:`neighbours` (one decision moved to another vertex) that
+        no stored policy matches yet, drawn at random among those that change the
+        fewest distributions (a move or a memory write before both), recorded as
+        ``Iteration.explored``; once every neighbour has been run the greedy choice
+        runs again. ``None`` or 0 disables it.
       search_tol: the single-source search's relative stopping tolerance
         (:data:`isreplay.search.SEARCH_FTOL`; ``ftol`` of :func:`optimize_policy`).
     """
@@ -290,7 +336,9 @@ def learn(
             est, ssq = s.value, s.sum_sq_weights
             result.best, result.best_estimate = policy, est
             if stall_window and _stalled(inc.data, source, est, stall_window):
-                greedy, policy, explored = policy, neighbour(policy, rng, floor), True
+                options = untried_neighbours(inc.data, policy, floor)
+                if options:
+                    greedy, policy, explored = policy, options[int(rng.integers(len(options)))], True
         trial = run_trial(env, policy, rng, seed=_trial_seed(seed, k))
         (tid,) = store.append([trial], policy)
         pid = policy_id_for(policy.to_spec())

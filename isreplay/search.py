@@ -35,8 +35,8 @@ GOLDEN = (math.sqrt(5) - 1) / 2  # 0.618...
 #: ``learn(search_tol=…)``, ``--search-tol``). Climbing further lets the chosen policy
 #: commit harder to the best trial while that trial carries all the weight. With
 #: external memory on load-unload (benchmarks/fig3_4_loadunload.py --search-tol 1e-12)
-#: that reaches 12 deliveries within 100 trials in 6 of 10 runs against 4, but none
-#: still uses such a policy at trial 100 (2 of 10 at 1e-6): the climb also leaves
+#: that reaches 12 deliveries within 100 trials in 17 of 40 held-out runs against 12,
+#: but none still uses such a policy at trial 100 (2 of 10 at 1e-6): the climb also leaves
 #: well-supported good policies for regions one high-return trial dominates. Internal
 #: memory does no better (5/10 within 50 against 8/10), and the fig 4.3 joint run on
 #: seed 0 fell to (15.3, 20.4) at 1e-9, so the default stays here.

@@ -169,35 +169,66 @@ TRAP_11 = {
 }
 
 
-def test_neighbour_moves_one_distribution_to_another_vertex():
-    from isreplay.learn import neighbour
-    from isreplay.policies import BoltzmannPolicy, FSCPolicy
+def test_neighbours_move_one_decision_to_another_vertex():
+    from isreplay.learn import neighbours
+    from isreplay.policies import BoltzmannPolicy, FactoredPolicy, FSCPolicy
 
     rng = np.random.default_rng(0)
-    p = FSCPolicy.random(5, 2, 2, rng)
+    p = FSCPolicy.random(5, 2, 2, rng)  # a controller: every distribution is a decision of its own
     blocks = p.constraints(1e-3).blocks
-    for _ in range(20):
-        q = neighbour(p, rng, 1e-3)
+    nbs = neighbours(p, 1e-3)
+    assert len(nbs) == len(blocks)  # two entries each: one other vertex per distribution
+    moved = set()
+    for q in nbs:
         changed = [(s, e) for s, e in blocks if not np.allclose(q.params[s:e], p.params[s:e])]
         assert len(changed) == 1
         s, e = changed[0]
         block = q.params[s:e]
         assert np.isclose(block.sum(), 1.0) and np.isclose(block.min(), 1e-3)
         assert int(np.argmax(block)) != int(np.argmax(p.params[s:e]))
+        moved.add((s, e))
+    assert moved == set(blocks)
+
+    # a factored table: one decision is an observation's joint action (move, memory write)
+    f = FactoredPolicy.random(10, [2, 2], rng)
+    fb = f.constraints(1e-3).blocks
+    nbs = neighbours(f, 1e-3)
+    assert len(nbs) == 10 * 3
+    for q in nbs:
+        changed = {i for i, (s, e) in enumerate(fb) if int(np.argmax(q.params[s:e])) != int(np.argmax(f.params[s:e]))}
+        assert changed and len({i % 10 for i in changed}) == 1  # one observation, one or both factors
+    assert len({tuple(np.round(q.params, 9)) for q in nbs}) == 30
+    moves = [sum(int(np.argmax(q.params[s:e]) != np.argmax(f.params[s:e])) for s, e in fb) for q in nbs]
+    assert moves == [1] * 20 + [2] * 10  # single moves first, then a move and a write together
+
     b = BoltzmannPolicy.from_spec({"class": "boltzmann", "features": "leftright_full", "weights": [0.5, -1.0]})
-    assert neighbour(b, rng) is b  # no simplex to move on
+    assert neighbours(b) == []  # no simplex to move on
     one_state = FSCPolicy.random(3, 2, 1, rng)  # memory blocks of size 1 cannot move
-    for _ in range(10):
-        q = neighbour(one_state, rng, 1e-3)
+    for q in neighbours(one_state, 1e-3):
         np.testing.assert_allclose(q.params[6:], one_state.params[6:])
 
 
-@pytest.mark.parametrize("window, explored", [(2, True), (0, False)])
-def test_a_stalled_estimate_makes_the_loop_try_a_neighbour(tmp_path, window, explored):
-    """Load-unload is deterministic: once greedy search sits on a near-deterministic
-    controller, its trials repeat the same return, which is also the estimate's maximum
-    (eq. 2.2 cannot exceed the best observed return), so greedy search alone never
-    leaves it. After ``stall_window`` such trials the loop runs a neighbour instead."""
+def test_untried_neighbours_leave_out_the_stored_ones(tmp_path):
+    from isreplay.learn import neighbours, untried_neighbours
+    from isreplay.policies import FSCPolicy
+
+    env_id = "isreplay/LoadUnload-v0"
+    env = make_env(env_id)
+    store = _store(tmp_path, env, env_id)
+    rng = np.random.default_rng(3)
+    p = FSCPolicy.random(5, 2, 2, rng)
+    nbs = neighbours(p, 1e-3)
+    near = nbs[4].with_params(nbs[4].params + np.r_[0.01, -0.01, np.zeros(len(p.params) - 2)])  # within tolerance
+    for q in (nbs[1], near):
+        store.append([run_trial(env, q, rng, seed=0)], q)
+    left = untried_neighbours(store.load(), p, 1e-3)
+    assert len(left) == len(nbs) - 2
+    assert not any(np.allclose(q.params, nbs[k].params) for q in left for k in (1, 4))
+
+
+def _trap_store(tmp_path):
+    """A load-unload store: one near-uniform controller's trial, then two trials of the
+    11-delivery trap controller. Returns (env, store, trap, rng, the trap's returns)."""
     from isreplay.policies import FSCPolicy, policy_from_spec
 
     env_id = "isreplay/LoadUnload-v0"
@@ -213,6 +244,18 @@ def test_a_stalled_estimate_makes_the_loop_try_a_neighbour(tmp_path, window, exp
         t = run_trial(env, trap, rng, seed=s)
         store.append([t], trap)
         returns.append(float(t.returns[0]))
+    return env, store, trap, rng, returns
+
+
+@pytest.mark.parametrize("window, explored", [(2, True), (0, False)])
+def test_a_stalled_estimate_makes_the_loop_try_a_neighbour(tmp_path, window, explored):
+    """Load-unload is deterministic: once greedy search sits on a near-deterministic
+    controller, its trials repeat the same return, which is also the estimate's maximum
+    (eq. 2.2 cannot exceed the best observed return), so greedy search alone never
+    leaves it. After ``stall_window`` such trials the loop runs a neighbour instead."""
+    from isreplay.policies import FSCPolicy
+
+    env, store, trap, rng, returns = _trap_store(tmp_path)
     assert returns == [11.0, 11.0]  # precondition: the trap's trials repeat themselves
     assert exact_returns(finite_model(env), trap)[0] < 11.0
     r = learn(env, store, FSCPolicy.random(5, 2, 2, rng), 4, seed=0, stall_window=window)
@@ -224,3 +267,18 @@ def test_a_stalled_estimate_makes_the_loop_try_a_neighbour(tmp_path, window, exp
     differs = int(np.sum([not np.allclose(it.policy.params[s:e], greedy.params[s:e])
                           for s, e in greedy.constraints().blocks]))
     assert differs == (1 if explored else 0)
+
+
+def test_a_stalled_loop_tries_each_neighbour_once(tmp_path):
+    """While the greedy choice is stalled (the 11-delivery controller, then a
+    12-delivery one), its neighbours are run one at a time, none twice."""
+    from isreplay.learn import NEIGHBOUR_TOL
+    from isreplay.policies import FSCPolicy
+
+    env, store, _, rng, _ = _trap_store(tmp_path)
+    r = learn(env, store, FSCPolicy.random(5, 2, 2, rng), 40, seed=0, stall_window=2)
+    tried = [it.policy.params for it in r.iterations if it.explored]
+    assert len(tried) >= 8  # drawn with replacement from ~21, eight or more would repeat in most runs
+    for i in range(len(tried)):
+        for j in range(i):
+            assert np.abs(tried[i] - tried[j]).max() > NEIGHBOUR_TOL

@@ -166,9 +166,10 @@ def test_fig3_4_internal_memory_12_deliveries_within_50_trials(loadunload_runs):
 
 @pytest.mark.slow
 @pytest.mark.xfail(reason="issue claim not met: measured 4/10 seeds within 100 trials (factored external-memory table, "
-                          "random start; 0/10 with the joint 10 x 4 table); within 200 trials 9/10, median first trial "
-                          "110: the normalised estimate sits on the luckiest trial (sum w~^2 = 1) for tens of trials; "
-                          "--search-tol 1e-12 reaches 6/10 but none stays (0/10 at trial 100, median 3.5)",
+                          "random start; 12/40 on seeds 100-139; 0/10 with the joint 10 x 4 table); within 200 trials "
+                          "8/10, median first trial 134: the normalised estimate sits on the luckiest trial "
+                          "(sum w~^2 = 1) for tens of trials; --search-tol 1e-12: 3/10 (17/40 on seeds 100-139), "
+                          "none still there at trial 100",
                    strict=False)
 def test_fig3_4_external_memory_12_deliveries_within_100_trials(loadunload_runs):
     reach = H.count_reaching(loadunload_runs["external"], 12.0, 100)
@@ -179,7 +180,7 @@ def test_fig3_4_external_memory_12_deliveries_within_100_trials(loadunload_runs)
 def test_fig3_4_internal_beats_external_beats_reinforce(loadunload_runs):
     """Fig 3.4's ordering, on the median over seeds of the best exact return reached:
     within the same 50 trials internal memory is ahead of external memory (measured 12.8
-    against 5.6), and external memory in 100 trials (12.0) is ahead of REINFORCE in 500 (4.0)."""
+    against 6.0), and external memory in 100 trials (11.9) is ahead of REINFORCE in 500 (4.0)."""
     best = lambda part, n: float(np.median(loadunload_runs[part][:, :n].max(axis=1)))  # noqa: E731
     assert best("internal", 50) >= 11.0
     assert best("internal", 50) > best("external", 50) + 2
@@ -191,7 +192,7 @@ def test_fig3_4_internal_beats_external_beats_reinforce(loadunload_runs):
 def test_fig3_5_internal_memory_much_faster_than_external():
     """Blind load-unload: a 4-state controller reaches ≥ 20 expected deliveries with a
     median of ≤ 25 trials; external memory (k = 4) needs more than 4x as many (measured:
-    median 16 against none of 10 within 100). About 2 minutes on two cores."""
+    median 15.5 against none of 10 within 100). About 2 minutes on two cores."""
     import fig3_5_blind as F
 
     res = H.run_many([F.spec("internal", s, 30) for s in range(4)] + [F.spec("external", s, 100) for s in range(4)])

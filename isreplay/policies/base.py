@@ -163,6 +163,13 @@ class Policy(abc.ABC):
     def n_params(self) -> int:
         return len(self.params)
 
+    def decisions(self) -> tuple[tuple[int, ...], ...]:
+        """The simplex blocks of :meth:`constraints` grouped into decisions: the
+        distributions that together choose what happens in one context (for a table,
+        each row alone). The learning loop's neighbour trials move one decision at a
+        time (:func:`isreplay.learn.neighbours`)."""
+        return tuple((b,) for b in range(len(self.constraints().blocks)))
+
     # ------------------------------------------------------------- likelihood
     @abc.abstractmethod
     def log_likelihood(self, batch: TrialBatch) -> np.ndarray:

@@ -100,6 +100,12 @@ class FactoredPolicy(Policy):
     def constraints(self, floor: float = DEFAULT_FLOOR) -> Constraints:
         return Constraints.concat([Constraints.simplex(self.n_observations, k, floor) for k in self.sizes])
 
+    def decisions(self) -> tuple[tuple[int, ...], ...]:
+        """One decision per observation: the rows of every factor there, i.e. one
+        distribution over the joint action (move and memory write for external memory)."""
+        x_n, f_n = self.n_observations, len(self.sizes)
+        return tuple(tuple(f * x_n + x for f in range(f_n)) for x in range(x_n))
+
     # ------------------------------------------------------------------ likelihood
     @cached_property
     def _joint_map(self) -> np.ndarray:
