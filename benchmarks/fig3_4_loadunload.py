@@ -25,7 +25,10 @@ trials 1..n, and the policy used at trial n.
 
     python benchmarks/fig3_4_loadunload.py [--runs 10] [--parts reinforce,external,internal]
         [--trials-reinforce 500] [--trials-external 100] [--trials-internal 50]
-        [--reinforce-grid] [--search-tol TOL] [--out DIR] [--json]
+        [--reinforce-grid] [--search-tol TOL] [--first-seed S] [--out DIR] [--json]
+
+``--first-seed S`` runs seeds S..S+runs-1 instead of 0..runs-1, for figures on held-out
+seeds (the "seeds 100..139" figures below: ``--first-seed 100 --runs 40``).
 
 ``--search-tol`` sets both IS learners' search tolerance (default: the library's,
 ``search.SEARCH_FTOL`` = 1e-6). A tighter one trades the two readings of "within n"
@@ -108,7 +111,11 @@ def main(argv=None) -> int:
     p.add_argument("--grid-runs", type=int, default=None, help="seeds per grid setting (default --runs)")
     p.add_argument("--search-tol", type=float, default=None,
                    help="the IS learners' search tolerance (default: search.SEARCH_FTOL)")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="the first run's seed (runs use seeds first..first+runs-1; default 0)")
     args = p.parse_args(argv)
+    if args.first_seed < 0:
+        p.error("--first-seed must be >= 0")
     if args.search_tol is not None and not 0.0 < args.search_tol < 1.0:
         p.error("--search-tol must be in (0, 1)")  # before any run (the REINFORCE grid included)
     parts = [s.strip() for s in args.parts.split(",") if s.strip()]
@@ -138,7 +145,8 @@ def main(argv=None) -> int:
                       f"{d['runs_reaching']['best']}/{d['runs_reaching']['runs']}",
                       f"{d['runs_reaching']['at']}/{d['runs_reaching']['runs']}"] for d in grid_report]
 
-    specs = [spec(part, s, trials[part], rf, args.search_tol) for part in parts for s in range(args.runs)]
+    seeds = range(args.first_seed, args.first_seed + args.runs)
+    specs = [spec(part, s, trials[part], rf, args.search_tol) for part in parts for s in seeds]
     results = H.run_many(specs, args.workers)
     wall = time.perf_counter() - t0
     by = {part: [r for r in results if r.spec.label == spec(part, 0, 1, rf).label] for part in parts}
@@ -162,7 +170,7 @@ def main(argv=None) -> int:
                          f"load-unload (fig 3.4): exact expected deliveries of the policy used (optimum {OPTIMUM:g})",
                          "expected deliveries")
     report = {
-        "figure": "3.4", "env": ENV, "runs": args.runs, "trials": trials, "optimum": OPTIMUM, "target": TARGET,
+        "figure": "3.4", "env": ENV, "runs": args.runs, "seeds": [seeds.start, seeds.stop - 1], "trials": trials, "optimum": OPTIMUM, "target": TARGET,
         "wall_seconds": wall, "reinforce_setting": rf, "reinforce_grid": grid_report, "search_tol": args.search_tol,
         "run_seconds": {part: [r.seconds for r in rs] for part, rs in by.items()},
         "at_trials": {labels[part]: H.summary_at(curves[labels[part]], _checkpoints(trials[part])) for part in parts},
