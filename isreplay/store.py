@@ -5,7 +5,7 @@ A store is a directory::
     STORE/
       store.json                 schema version, world, reward sources, spaces
       policies/<policy_id>.parquet   policy_id, spec (JSON text or null), created_at
-      trials/<time>-<uuid>.parquet   one row per trial (see schemas/trials.md)
+      trials/<time>-<uuid>.parquet   one row per trial (see schemas/v1/trials.columns.json)
       .cache/                    derived data (mixture denominators); safe to delete
 
 Every file is written to a temporary name in the same directory, flushed to disk
@@ -13,7 +13,10 @@ and renamed into place, so readers never see a partial file, a writer killed
 mid-append leaves the store valid, and concurrent writers (each writing files of
 unique names) lose nothing. A policy file is durable before any trial file that
 references it. Policy ids are content hashes of the canonical spec, so writing the
-same policy twice is harmless.
+same policy twice is harmless. Creating a store is atomic as well (built in a hidden
+sibling directory, then renamed), file modes follow the umask, and a store holds no
+symbolic links (refused by the reader and by :meth:`Store.validate`, naming the path).
+The ``.cache`` is keyed on the bytes of every file (:mod:`isreplay.cache`).
 
 Analysts can read a store without isreplay::
 
@@ -23,23 +26,27 @@ Analysts can read a store without isreplay::
 
 from __future__ import annotations
 
+import errno
+import functools
 import hashlib
 import json
 import math
 import os
 import re
-import tempfile
+import shutil
 import uuid
 from dataclasses import dataclass, field
+from functools import cached_property
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Collection, Iterator, Sequence
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from isreplay.cache import DensityCache, content_key
 from isreplay.data import Trial, TrialBatch, segment_sum
 from isreplay.errors import IsReplayError, PolicyError, StoreError
 from isreplay.estimators import ReplayData
@@ -48,6 +55,9 @@ from isreplay.policies import Policy, policy_from_spec
 SCHEMA_VERSION = 1
 FORMAT_NAME = "isreplay-store"
 SOURCE_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+POLICY_ID = re.compile(r"^[A-Za-z0-9_-][A-Za-z0-9_.-]*$")  # also a file name: no leading "."
+FILE_VERSION_KEY = b"isreplay_schema_version"  # Parquet key-value metadata; the value is the string "1"
+LOGP_TOLERANCE = 1e-9  # logged Σ behavior_logp vs the spec's log-likelihood (validate)
 TRIAL_FIXED_COLUMNS = ("trial_id", "policy_id", "seed", "n_steps", "created_at", "observations", "actions", "behavior_logp")
 
 
@@ -61,6 +71,8 @@ class SpaceInfo:
     shape: tuple[int, ...] | None = None
     low: tuple[float, ...] | None = None
     high: tuple[float, ...] | None = None
+    #: an integer grid stored as one row-major index: (shape, low) per dimension
+    grid: tuple[tuple[int, ...], tuple[int, ...]] | None = None
 
     @property
     def discrete(self) -> bool:
@@ -72,7 +84,10 @@ class SpaceInfo:
 
     def to_json(self) -> dict:
         if self.discrete:
-            return {"type": "discrete", "n": self.n}
+            d = {"type": "discrete", "n": self.n}
+            if self.grid is not None:
+                d["grid"] = {"shape": list(self.grid[0]), "low": list(self.grid[1])}
+            return d
         return {"type": "box", "shape": list(self.shape), "low": list(self.low), "high": list(self.high)}
 
     @classmethod
@@ -81,37 +96,72 @@ class SpaceInfo:
             raise StoreError(f"{where}: space must be an object with type 'discrete' or 'box'")
         if d["type"] == "discrete":
             n = d.get("n")
-            if not isinstance(n, int) or n < 1:
+            if not _is_int(n) or n < 1:
                 raise StoreError(f"{where}: a discrete space needs a positive integer 'n'")
-            return cls("discrete", n=n)
+            grid = d.get("grid")
+            if grid is None:
+                return cls("discrete", n=n)
+            shape, low = (grid.get("shape"), grid.get("low")) if isinstance(grid, dict) else (None, None)
+            if not (isinstance(shape, list) and isinstance(low, list) and shape and len(shape) == len(low)
+                    and all(_is_int(v) and v >= 1 for v in shape) and all(_is_int(v) for v in low)):
+                raise StoreError(f"{where}: 'grid' needs 'shape' (positive integers) and 'low' (integers) of one length")
+            if math.prod(shape) != n:
+                raise StoreError(f"{where}: grid shape {shape} holds {math.prod(shape)} cells, but n is {n}")
+            return cls("discrete", n=n, grid=(tuple(shape), tuple(low)))
         shape = d.get("shape")
-        if not (isinstance(shape, list) and len(shape) == 1 and isinstance(shape[0], int) and shape[0] >= 1):
+        if not (isinstance(shape, list) and len(shape) == 1 and _is_int(shape[0]) and shape[0] >= 1):
             raise StoreError(f"{where}: a box space needs a one-dimensional 'shape' such as [2]")
-        low = tuple(_json_float(v) for v in d.get("low", [-math.inf] * shape[0]))
-        high = tuple(_json_float(v) for v in d.get("high", [math.inf] * shape[0]))
-        if len(low) != shape[0] or len(high) != shape[0]:
-            raise StoreError(f"{where}: box 'low' and 'high' must have {shape[0]} entries")
-        return cls("box", shape=tuple(shape), low=low, high=high)
+        bounds = {}
+        for key, default in (("low", -math.inf), ("high", math.inf)):
+            values = d.get(key, [default] * shape[0])
+            if not isinstance(values, list) or len(values) != shape[0]:
+                raise StoreError(f"{where}: box '{key}' must be a list of {shape[0]} entries")
+            bounds[key] = tuple(_json_float(v, f"{where}: {key}[{i}]") for i, v in enumerate(values))
+        if any(lo > hi for lo, hi in zip(bounds["low"], bounds["high"])):
+            raise StoreError(f"{where}: box 'low' exceeds 'high'")
+        return cls("box", shape=tuple(shape), low=bounds["low"], high=bounds["high"])
 
     @classmethod
-    def from_gym(cls, space: Any) -> "SpaceInfo":
+    def from_gym(cls, space: Any, grid: dict | None = None) -> "SpaceInfo":
+        """The description of a Gymnasium space; ``grid`` (``{"shape", "low"}``, from
+        :func:`isreplay.worlds.grid_info`) marks a discrete space that indexes an integer grid."""
         import gymnasium.spaces as gs
 
         if isinstance(space, gs.Discrete):
             if int(space.start) != 0:
                 raise StoreError("discrete spaces must start at 0")
-            return cls("discrete", n=int(space.n))
+            g = None if grid is None else (tuple(int(v) for v in grid["shape"]), tuple(int(v) for v in grid["low"]))
+            return cls("discrete", n=int(space.n), grid=g)
         if isinstance(space, gs.Box) and len(space.shape) == 1:
             return cls("box", shape=tuple(space.shape), low=tuple(map(float, space.low)), high=tuple(map(float, space.high)))
         raise StoreError(f"unsupported space {space}: isreplay stores Discrete spaces and 1-D Box observations")
 
 
-def _json_float(v: Any) -> float:
-    if v is None:
-        return math.nan
-    if isinstance(v, str):
-        return float(v)  # "inf" / "-inf"
-    return float(v)
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _json_float(v: Any, where: str) -> float:
+    """A box bound: a finite JSON number, or the string "inf" / "-inf" (JSON has no infinity)."""
+    if isinstance(v, str) and v in ("inf", "-inf"):
+        return float(v)
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        try:
+            x = float(v)
+        except OverflowError:
+            x = math.inf
+        if math.isfinite(x):
+            return x
+    raise StoreError(f"{where}: {_short(v)} is not a finite number or the string 'inf' / '-inf'")
+
+
+def _short(v: Any, limit: int = 60) -> str:
+    """``repr(v)`` cut to ``limit`` characters, for one-line messages about hostile values."""
+    try:
+        r = repr(v)
+    except (RecursionError, ValueError):
+        r = f"<{type(v).__name__}>"
+    return r if len(r) <= limit else r[: limit - 3] + "..."
 
 
 def _space_json_value(x: float) -> Any:
@@ -161,33 +211,41 @@ class StoreInfo:
 
     @classmethod
     def from_json(cls, d: Any, where: str) -> "StoreInfo":
+        """Parse ``store.json``: the version first, then ``schemas/v1/store.schema.json``."""
         if not isinstance(d, dict):
             raise StoreError(f"{where}: must hold a JSON object")
+        if d.get("format", FORMAT_NAME) != FORMAT_NAME:
+            raise StoreError(f"{where}: format {_short(d.get('format'))} is not {FORMAT_NAME!r}")
         version = d.get("schema_version")
-        if not isinstance(version, int):
+        if not _is_int(version):
             raise StoreError(f"{where}: 'schema_version' is missing or not an integer")
         if version > SCHEMA_VERSION:
             raise StoreError(
                 f"{where}: schema version {version} is newer than this isreplay supports ({SCHEMA_VERSION}); upgrade isreplay"
             )
-        for key in ("sources", "observation_space", "action_space"):
-            if key not in d:
-                raise StoreError(f"{where}: '{key}' is missing")
-        sources = d["sources"]
-        if not isinstance(sources, list) or not all(isinstance(s, str) for s in sources):
-            raise StoreError(f"{where}: 'sources' must be a list of names")
+        _check_store_json_schema(d, where)
         world = d.get("world") or {}
         if not isinstance(world, dict):
             raise StoreError(f"{where}: 'world' must be an object or null")
+        sources = d.get("sources")
+        if not isinstance(sources, list) or not all(isinstance(s, str) for s in sources):
+            raise StoreError(f"{where}: 'sources' must be a list of names")
+        kwargs, memory, features = world.get("kwargs", {}), world.get("external_memory"), d.get("default_features")
+        if not isinstance(world.get("id", ""), str) or not isinstance(kwargs, dict):
+            raise StoreError(f"{where}: world 'id' must be a string and 'kwargs' an object")
+        if memory is not None and not (_is_int(memory) and memory >= 1):
+            raise StoreError(f"{where}: world 'external_memory' must be a positive integer or null")
+        if features is not None and not isinstance(features, str):
+            raise StoreError(f"{where}: 'default_features' must be a string or null")
         try:
             return cls(
                 sources=tuple(sources),
-                observation_space=SpaceInfo.from_json(d["observation_space"], f"{where}: observation_space"),
-                action_space=SpaceInfo.from_json(d["action_space"], f"{where}: action_space"),
+                observation_space=SpaceInfo.from_json(d.get("observation_space"), f"{where}: observation_space"),
+                action_space=SpaceInfo.from_json(d.get("action_space"), f"{where}: action_space"),
                 world_id=world.get("id"),
-                world_kwargs=world.get("kwargs") or {},
-                external_memory=world.get("external_memory"),
-                default_features=d.get("default_features"),
+                world_kwargs=kwargs,
+                external_memory=memory,
+                default_features=features,
                 schema_version=version,
             )
         except StoreError as e:
@@ -210,6 +268,77 @@ class StoreInfo:
                 f"the store's {self.world_id} {self.world_kwargs} (external memory {self.external_memory})"
             )
         return None
+
+
+SCHEMA_DIR = Path(__file__).resolve().parents[1] / "schemas" / f"v{SCHEMA_VERSION}"
+
+
+@functools.lru_cache(maxsize=1)
+def _store_json_validator() -> Any:
+    """A JSON Schema validator for ``store.json`` (``schemas/v1/store.schema.json``).
+
+    ``None`` where isreplay is installed without its ``schemas/`` directory; then
+    :meth:`StoreInfo.from_json`'s own checks (which are at least as strict) still apply.
+    """
+    import jsonschema
+
+    try:
+        schema = json.loads((SCHEMA_DIR / "store.schema.json").read_text(encoding="utf-8"))
+    except OSError:
+        return None
+    return jsonschema.Draft202012Validator(schema)
+
+
+def _check_store_json_schema(d: dict, where: str) -> None:
+    """Raise a one-line :class:`StoreError` naming the first key that breaks the schema."""
+    from jsonschema.exceptions import best_match
+
+    validator = _store_json_validator()
+    if validator is None:
+        return
+    try:
+        err = best_match(validator.iter_errors(d))
+    except RecursionError:
+        raise StoreError(f"{where}: JSON nested too deeply") from None
+    if err is None:
+        return
+    key = "/".join(str(p) for p in err.absolute_path)
+    msg = " ".join(err.message.split())
+    if len(msg) > 160:
+        msg = msg[:157] + "..."
+    at = f"'{key}': " if key else ""
+    raise StoreError(f"{where}: {at}{msg} (see schemas/v{SCHEMA_VERSION}/store.schema.json)")
+
+
+def read_json_file(path: Path) -> Any:
+    """Parse a small JSON file strictly: UTF-8, standard JSON (no NaN/Infinity), bounded depth.
+
+    Every failure is a one-line :class:`StoreError` naming the file.
+    """
+    try:
+        raw = path.read_bytes()
+    except OSError as e:
+        raise StoreError(f"{path}: cannot read ({e.strerror})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise StoreError(f"{path}: not UTF-8 (byte {raw[e.start]:#04x} at offset {e.start})") from None
+    return parse_json_text(text, str(path))
+
+
+def parse_json_text(text: str, where: str) -> Any:
+    """``json.loads`` refusing NaN/Infinity and deep nesting with a one-line :class:`StoreError`."""
+    def no_constant(name: str) -> Any:
+        raise ValueError(f"{name} is not JSON")
+
+    try:
+        return json.loads(text, parse_constant=no_constant)
+    except json.JSONDecodeError as e:
+        raise StoreError(f"{where}: not valid JSON ({e.msg} at line {e.lineno})") from None
+    except ValueError as e:
+        raise StoreError(f"{where}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise StoreError(f"{where}: JSON nested too deeply") from None
 
 
 # --------------------------------------------------------------------------- arrow schemas
@@ -270,10 +399,20 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _temp_name(final: Path) -> Path:
+    """A fresh hidden name beside ``final`` (readers skip names that start with a dot)."""
+    return final.parent / f".{final.name}.{uuid.uuid4().hex[:16]}.tmp"
+
+
 def _atomic_write(final: Path, write) -> None:
-    """Write via ``write(tmp_path)`` to a temporary file, fsync, then rename to ``final``."""
-    fd, tmp = tempfile.mkstemp(prefix=".", suffix=".tmp", dir=final.parent)
-    os.close(fd)
+    """Write via ``write(tmp_path)`` to a temporary file, fsync, then rename to ``final``.
+
+    The temporary file is created exclusively with mode 0666 less the umask (so a
+    store written under umask 022 is readable by other users, as the README's DuckDB
+    and polars queries need), not with ``mkstemp``'s 0600.
+    """
+    tmp = _temp_name(final)
+    os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
     try:
         write(tmp)
         with open(tmp, "rb+") as f:
@@ -286,6 +425,116 @@ def _atomic_write(final: Path, write) -> None:
             pass
         raise
     _fsync_dir(final.parent)
+
+
+def _write_new_file(path: Path, text: str) -> None:
+    """Create ``path`` exclusively (mode 0666 less the umask) holding ``text``, flushed to disk."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _create_by_rename(path: Path, text: str) -> None:
+    """Build a store in a hidden sibling directory and rename it to ``path``.
+
+    If ``path`` appeared meanwhile (a concurrent creator won, or someone made a
+    directory), the rename fails, the sibling is discarded, and the caller goes on with
+    whatever ``path`` now holds.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.{uuid.uuid4().hex[:16]}.new-store"
+    os.mkdir(tmp)  # mode 0777 less the umask
+    try:
+        _write_new_file(tmp / "store.json", text)
+        (tmp / "policies").mkdir()
+        (tmp / "trials").mkdir()
+        _fsync_dir(tmp)
+        try:
+            os.rename(tmp, path)  # atomic; onto a missing path or an empty directory only
+        except OSError as e:
+            if e.errno not in (errno.EEXIST, errno.ENOTEMPTY, errno.EISDIR):
+                raise
+        else:
+            _fsync_dir(path.parent)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _create_in_place(path: Path, text: str) -> None:
+    """Give the existing directory ``path`` a ``store.json`` unless it has one (or holds other files).
+
+    An advisory ``flock`` on the directory serialises concurrent creators where the file
+    system supports it; without one the check still ignores creators' own temporaries,
+    and the final ``os.link`` is an atomic create-if-absent.
+    """
+    meta = path / "store.json"
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    try:
+        try:
+            import fcntl
+
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except (ImportError, OSError):
+            pass
+        if os.path.lexists(meta):
+            return
+        if any(not _creation_leftover(p) for p in path.iterdir()):
+            raise StoreError(f"{path}: directory is not empty and holds no store.json")
+        tmp = _temp_name(meta)
+        _write_new_file(tmp, text)
+        try:
+            os.link(tmp, meta)  # atomic create-if-absent
+        except FileExistsError:
+            pass
+        finally:
+            os.unlink(tmp)
+        _fsync_dir(path)
+    finally:
+        os.close(fd)
+
+
+def _creation_leftover(p: Path) -> bool:
+    """Entries a directory may hold and still become a store: ``.cache``, creators' temporaries."""
+    return p.name == ".cache" or (p.name.startswith(".store.json.") and p.name.endswith(".tmp"))
+
+
+def _link_message(p: Path, root: Path) -> str:
+    """The refusal of a symbolic link ``p`` inside the store ``root``."""
+    try:
+        target = os.readlink(p)
+        inside = (p.parent / target).resolve().is_relative_to(root.resolve())
+    except (OSError, RuntimeError):
+        target, inside = "?", False
+    where = "inside the store" if inside else "outside the store"
+    return f"{p}: is a symbolic link (to {target}, {where}); a store may hold no symbolic links"
+
+
+def _store_files(directory: Path, root: Path) -> list[Path]:
+    """The ``*.parquet`` files of a store directory (names starting with '.' are temporaries).
+
+    Refuses, naming the path, a directory that is a symbolic link and an entry that is a
+    symbolic link or not a regular file (pyarrow would read a directory as a data set).
+    """
+    if directory.is_symlink():
+        raise StoreError(_link_message(directory, root))
+    try:
+        entries = list(os.scandir(directory))
+    except FileNotFoundError:
+        return []
+    except NotADirectoryError:
+        raise StoreError(f"{directory}: is not a directory") from None
+    out = []
+    for e in entries:
+        if e.name.startswith(".") or not e.name.endswith(".parquet"):
+            continue
+        if e.is_symlink():
+            raise StoreError(_link_message(Path(e.path), root))
+        if not e.is_file(follow_symlinks=False):
+            raise StoreError(f"{e.path}: is not a regular file")
+        out.append(Path(e.path))
+    return sorted(out)
 
 
 def _now() -> datetime:
@@ -314,10 +563,12 @@ class Store:
         return self.path / ".cache"
 
     def trial_files(self) -> list[Path]:
-        return sorted(p for p in self.trials_dir.glob("*.parquet") if not p.name.startswith("."))
+        """The trial files, sorted; a symbolic link or a non-file among them is a :class:`StoreError`."""
+        return _store_files(self.trials_dir, self.path)
 
     def policy_files(self) -> list[Path]:
-        return sorted(p for p in self.policies_dir.glob("*.parquet") if not p.name.startswith("."))
+        """The policy files, sorted; a symbolic link or a non-file among them is a :class:`StoreError`."""
+        return _store_files(self.policies_dir, self.path)
 
     # ---------------------------------------------------------------- open / create
     @classmethod
@@ -326,42 +577,37 @@ class Store:
         meta = path / "store.json"
         if not path.is_dir():
             raise StoreError(f"{path}: no such store directory")
+        for p in (meta, path / "policies", path / "trials"):
+            if p.is_symlink():
+                raise StoreError(_link_message(p, path))
         if not meta.is_file():
             raise StoreError(f"{meta}: missing (not an isreplay store?)")
-        try:
-            d = json.loads(meta.read_text())
-        except json.JSONDecodeError as e:
-            raise StoreError(f"{meta}: not valid JSON ({e.msg} at line {e.lineno})") from None
-        except OSError as e:
-            raise StoreError(f"{meta}: cannot read ({e.strerror})") from None
+        d = read_json_file(meta)  # one-line StoreError for unreadable, non-UTF-8, deep or non-standard JSON
         if isinstance(d, dict) and d.get("format", FORMAT_NAME) != FORMAT_NAME:
             raise StoreError(f"{meta}: format {d.get('format')!r} is not {FORMAT_NAME!r}")
         return cls(path, StoreInfo.from_json(d, str(meta)))
 
     @classmethod
     def create(cls, path: str | Path, info: StoreInfo) -> "Store":
-        """Create a store, or open an existing one if it is compatible with ``info``."""
+        """Create a store, or open an existing one if it is compatible with ``info``.
+
+        Creation is atomic, so concurrent creators all succeed: a missing store is
+        built (``store.json``, ``policies/``, ``trials/``) in a hidden sibling directory
+        that is then renamed into place; one creator's rename wins, the others discard
+        theirs and open the winner's store. An existing empty directory (or one with
+        only ``.cache``) gets its ``store.json`` in place, under an advisory lock on the
+        directory, by an atomic create-if-absent.
+        """
         path = Path(path)
-        if path.exists() and not path.is_dir():
+        if os.path.lexists(path) and not path.is_dir():  # a file, or a dangling symbolic link
             raise StoreError(f"{path}: exists and is not a directory")
         meta = path / "store.json"
-        if not meta.exists():
-            if path.is_dir() and any(p.name != ".cache" for p in path.iterdir()):
-                raise StoreError(f"{path}: directory is not empty and holds no store.json")
-            path.mkdir(parents=True, exist_ok=True)
+        if not os.path.lexists(meta):
             text = json.dumps(info.to_json(), indent=2) + "\n"
-            fd, tmp = tempfile.mkstemp(prefix=".", suffix=".tmp", dir=path)
-            with os.fdopen(fd, "w") as f:
-                f.write(text)
-                f.flush()
-                os.fsync(f.fileno())
-            try:
-                os.link(tmp, meta)  # atomic create-if-absent: a concurrent creator wins cleanly
-            except FileExistsError:
-                pass
-            finally:
-                os.unlink(tmp)
-            _fsync_dir(path)
+            if not path.is_dir():
+                _create_by_rename(path, text)
+            if not os.path.lexists(meta):
+                _create_in_place(path, text)
         store = cls.open(path)
         reason = store.info.compatible_with(info)
         if reason:
@@ -376,6 +622,11 @@ class Store:
         spec = None if policy is None else policy.to_spec()
         if policy is not None:
             self._check_policy(policy)
+        if spec is not None and policy_id is not None and policy_id != policy_id_for(spec):
+            raise StoreError(
+                f"policy id {policy_id!r} given for a policy with a spec: a spec'd policy's id is the hash "
+                f"of its spec ({policy_id_for(spec)})"
+            )
         pid = policy_id or policy_id_for(spec)
         final = self.policies_dir / f"{_safe_name(pid)}.parquet"
         if final.exists():
@@ -440,11 +691,11 @@ class Store:
                 return f"observation out of range [0, {obs_space.n})"
         elif obs.shape[1:] != (obs_space.dim,) or not np.all(np.isfinite(obs)):
             return f"observations must be finite vectors of length {obs_space.dim}"
-        if np.isnan(rew).any():
-            return "a reward is NaN"
+        if not np.all(np.isfinite(rew)):
+            return "a reward is NaN or infinite (rewards must be finite)"
         if t.behavior_logp is not None:
             lp = np.asarray(t.behavior_logp, dtype=float)
-            if lp.shape != (T,) or np.isnan(lp).any() or (lp > 1e-12).any():
+            if lp.shape != (T,) or not np.all(np.isfinite(lp)) or (lp > 1e-12).any():
                 return "behavior_logp must hold one log-probability (≤ 0) per step"
         elif need_logp:
             return "a trial without a behaviour policy spec needs behavior_logp"
@@ -473,143 +724,188 @@ class Store:
 
     # ---------------------------------------------------------------- reading
     def _read_policy_file(self, path: Path) -> dict[str, str | None]:
-        try:
-            table = pq.read_table(path)
-        except Exception as e:  # pyarrow raises several types for corrupt files
-            raise StoreError(f"{path}: unreadable Parquet file ({_first_line(e)})") from None
-        for name in ("policy_id", "spec"):
-            if name not in table.column_names:
-                raise StoreError(f"{path}: column '{name}' is missing")
-        if not pa.types.is_string(table.schema.field("policy_id").type) and not pa.types.is_large_string(table.schema.field("policy_id").type):
-            raise StoreError(f"{path}: column 'policy_id' must be a string")
-        out = {}
-        for pid, spec in zip(table.column("policy_id").to_pylist(), table.column("spec").to_pylist()):
-            if pid is None:
-                raise StoreError(f"{path}: a policy_id is null")
-            out[pid] = spec
-        return out
+        """The one row of ``policies/<policy_id>.parquet`` as ``{policy_id: spec}``."""
+        table = _read_parquet(path)
+        _check_file_version(path, table.schema)
+        table = _conform(path, table, POLICY_SCHEMA, optional=())
+        if table.num_rows != 1:
+            raise StoreError(f"{path}: holds {table.num_rows} rows; a policy file holds exactly one policy")
+        for f in POLICY_SCHEMA:
+            if not f.nullable and table.column(f.name).null_count:
+                raise StoreError(f"{path}: column '{f.name}' is null")
+        pid, spec = _strings(path, table, "policy_id")[0], _strings(path, table, "spec")[0]
+        if not POLICY_ID.fullmatch(pid):
+            raise StoreError(f"{path}: policy id {_short(pid)} must use only letters, digits, '_', '-' and '.'")
+        if path.name != f"{pid}.parquet":
+            raise StoreError(f"{path}: holds policy {_short(pid)}; the file of a policy is named <policy_id>.parquet")
+        return {pid: spec}
 
-    def load_policies(self) -> dict[str, Policy | None]:
-        """Every stored policy by id (``None`` for policies known only by propensities)."""
+    def _policy_specs(self) -> dict[str, tuple[str | None, Path]]:
+        """``{policy_id: (spec text or None, file)}``; one id never has two specs."""
         specs: dict[str, tuple[str | None, Path]] = {}
         for path in self.policy_files():
             for pid, spec in self._read_policy_file(path).items():
                 if pid in specs and specs[pid][0] != spec:
                     raise StoreError(f"{path}: policy id {pid!r} also appears in {specs[pid][1].name} with another spec")
                 specs[pid] = (spec, path)
-        out: dict[str, Policy | None] = {}
-        for pid, (spec, path) in specs.items():
-            if spec is None:
-                out[pid] = None
-                continue
-            try:
-                policy = policy_from_spec(json.loads(spec), default_features=self.info.default_features)
-                self._check_policy(policy)
-            except json.JSONDecodeError as e:
-                raise StoreError(f"{path}: spec of policy {pid!r} is not valid JSON ({e.msg})") from None
-            except PolicyError as e:
-                raise StoreError(f"{path}: policy {pid!r}: {e}") from None
-            out[pid] = policy
-        return out
+        return specs
+
+    def _policy_from_text(self, pid: str, spec: str | None, path: Path) -> Policy | None:
+        if spec is None:
+            return None
+        parsed = parse_json_text(spec, f"{path}: spec of policy {pid!r}")
+        try:
+            policy = policy_from_spec(parsed, default_features=self.info.default_features)
+            self._check_policy(policy)
+        except PolicyError as e:
+            raise StoreError(f"{path}: policy {pid!r}: {e}") from None
+        except (TypeError, ValueError, KeyError, RecursionError) as e:  # a hostile spec the parser did not foresee
+            raise StoreError(f"{path}: policy {pid!r}: malformed spec ({type(e).__name__}: {_first_line(e)})") from None
+        return policy
+
+    def load_policies(self) -> dict[str, Policy | None]:
+        """Every stored policy by id (``None`` for policies known only by propensities)."""
+        return {pid: self._policy_from_text(pid, spec, path) for pid, (spec, path) in self._policy_specs().items()}
 
     def iter_trial_tables(self) -> Iterator[tuple[Path, pa.Table]]:
         for path in self.trial_files():
             yield path, self._read_trial_file(path)
 
     def _read_trial_file(self, path: Path) -> pa.Table:
-        try:
-            table = pq.read_table(path)
-        except Exception as e:
-            raise StoreError(f"{path}: unreadable Parquet file ({_first_line(e)})") from None
-        return self._check_trial_table(path, table)
+        return self._check_trial_table(path, _read_parquet(path))
 
     def _check_trial_table(self, path: Path, table: pa.Table) -> pa.Table:
-        expected = trial_schema(self.info)
-        for f in expected:
-            if f.name not in table.column_names:
-                if f.name in ("seed", "behavior_logp"):  # optional columns
-                    table = table.append_column(f, pa.nulls(table.num_rows, f.type))
-                    continue
-                raise StoreError(f"{path}: column '{f.name}' is missing")
-            actual = table.schema.field(f.name).type
-            if actual != f.type:
-                try:
-                    col = table.column(f.name).cast(f.type)
-                except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
-                    raise StoreError(f"{path}: column '{f.name}' has type {actual}, expected {f.type}") from None
-                if not _cast_is_lossless(actual, f.type):
-                    raise StoreError(f"{path}: column '{f.name}' has type {actual}, expected {f.type}")
-                table = table.set_column(table.column_names.index(f.name), f.name, col)
-        table = table.select([f.name for f in expected])
-        for name in ("trial_id", "policy_id", "n_steps", "observations", "actions"):
-            if table.column(name).null_count:
-                raise StoreError(f"{path}: column '{name}' has a null value")
+        """``table`` cast losslessly to :func:`trial_schema`, after every check of
+        ``schemas/v1/trials.columns.json``; a :class:`StoreError` names the file, the
+        trial and the column of the first problem."""
+        _check_file_version(path, table.schema)
+        table = _conform(path, table, trial_schema(self.info), optional=("seed", "behavior_logp"))
+        at = functools.partial(_trial_at, path, table)
+        for f in table.schema:
+            if not f.nullable and table.column(f.name).null_count:
+                raise StoreError(f"{at(_first_true(table.column(f.name).is_null()))}: column '{f.name}' is null")
         n_steps = table.column("n_steps").to_numpy(zero_copy_only=False).astype(np.int64)
-        obs_space, n_act = self.info.observation_space, self.info.action_space.n
-        list_cols = ["observations", "actions"] + [f"rewards_{s}" for s in self.info.sources]
-        for name in list_cols:
+        sources = self.info.sources
+        lp = table.column("behavior_logp")
+        logged = ~lp.is_null().to_numpy(zero_copy_only=False)
+        for name in ["observations", "actions"] + [f"rewards_{s}" for s in sources] + ["behavior_logp"]:
             col = table.column(name)
-            if col.null_count:
-                raise StoreError(f"{path}: column '{name}' has a null value")
-            lengths = pc.list_value_length(col).to_numpy(zero_copy_only=False)
-            bad = np.flatnonzero(lengths != n_steps)
+            present = logged if name == "behavior_logp" else np.ones(table.num_rows, dtype=bool)
+            lengths = pc.list_value_length(col).fill_null(0).to_numpy(zero_copy_only=False)
+            bad = np.flatnonzero(present & (lengths != n_steps))
             if len(bad):
-                tid = table.column("trial_id")[int(bad[0])].as_py()
-                raise StoreError(f"{path}: trial {tid}: '{name}' has {lengths[bad[0]]} entries but n_steps is {n_steps[bad[0]]}")
+                i = int(bad[0])
+                raise StoreError(f"{at(i)}: '{name}' has {int(lengths[i])} entries but n_steps is {n_steps[i]}")
+            rows = _element_rows(np.where(present, n_steps, 0))
+            flat = pc.list_flatten(col)
+            if flat.null_count:
+                raise StoreError(f"{at(rows(_first_true(flat.is_null())))}: column '{name}' has a null element")
+            if pa.types.is_fixed_size_list(flat.type):
+                d = flat.type.list_size
+                inner = pc.list_flatten(flat)
+                if inner.null_count:
+                    raise StoreError(f"{at(rows(_first_true(inner.is_null()) // d))}: column '{name}' has a null element")
+        rows = _element_rows(n_steps)
+        obs_space, n_act = self.info.observation_space, self.info.action_space.n
         acts = pc.list_flatten(table.column("actions")).to_numpy(zero_copy_only=False)
         if len(acts) and (acts.min() < 0 or acts.max() >= n_act):
-            raise StoreError(f"{path}: an action is out of range [0, {n_act})")
+            bad = np.flatnonzero((acts < 0) | (acts >= n_act))
+            raise StoreError(f"{at(rows(bad[0]))}: an action is out of range [0, {n_act}): {acts[bad[0]]}")
         obs_flat = pc.list_flatten(table.column("observations"))
         if obs_space.discrete:
             obs = obs_flat.to_numpy(zero_copy_only=False)
             if len(obs) and (obs.min() < 0 or obs.max() >= obs_space.n):
-                raise StoreError(f"{path}: an observation is out of range [0, {obs_space.n})")
+                bad = np.flatnonzero((obs < 0) | (obs >= obs_space.n))
+                raise StoreError(f"{at(rows(bad[0]))}: an observation is out of range [0, {obs_space.n}): {obs[bad[0]]}")
         else:
             obs = pc.list_flatten(obs_flat).to_numpy(zero_copy_only=False)
-            if obs_flat.null_count or not np.all(np.isfinite(obs)):
-                raise StoreError(f"{path}: an observation vector has a null or non-finite entry")
+            bad = np.flatnonzero(~np.isfinite(obs))
+            if len(bad):
+                raise StoreError(f"{at(rows(bad[0] // obs_space.dim))}: an observation vector has a non-finite entry ({obs[bad[0]]})")
         offsets = np.concatenate([[0], np.cumsum(n_steps)])
-        for s in self.info.sources:
+        for s in sources:
             r = pc.list_flatten(table.column(f"rewards_{s}")).to_numpy(zero_copy_only=False).astype(float)
-            if np.isnan(r).any():
-                raise StoreError(f"{path}: a reward of source '{s}' is NaN")
+            bad = np.flatnonzero(~np.isfinite(r))
+            if len(bad):
+                raise StoreError(f"{at(rows(bad[0]))}: rewards_{s} holds {r[bad[0]]}; rewards must be finite (not NaN or ±inf)")
             ret = table.column(f"return_{s}").to_numpy(zero_copy_only=False).astype(float)
-            if np.isnan(ret).any():
-                raise StoreError(f"{path}: a return of source '{s}' is NaN or null")
+            bad = np.flatnonzero(~np.isfinite(ret))
+            if len(bad):
+                raise StoreError(f"{at(int(bad[0]))}: return_{s} is {ret[bad[0]]}; returns must be finite (not NaN or ±inf)")
             sums = segment_sum(r, offsets)
-            bad = np.flatnonzero(np.abs(sums - ret) > 1e-6 * np.maximum(1.0, np.abs(ret)))
+            bad = np.flatnonzero(~(np.abs(sums - ret) <= 1e-6 * np.maximum(1.0, np.abs(ret))))
             if len(bad):
-                tid = table.column("trial_id")[int(bad[0])].as_py()
-                raise StoreError(f"{path}: trial {tid}: return_{s} = {ret[bad[0]]:g} is not the sum of its rewards ({sums[bad[0]]:g})")
-        lp = table.column("behavior_logp")
-        present = ~lp.is_null().to_numpy(zero_copy_only=False)
-        if present.any():
-            lengths = pc.list_value_length(lp).to_numpy(zero_copy_only=False)
-            bad = np.flatnonzero(present & (lengths != n_steps))
-            if len(bad):
-                raise StoreError(f"{path}: behavior_logp of a trial has {lengths[bad[0]]} entries but n_steps is {n_steps[bad[0]]}")
+                i = int(bad[0])
+                raise StoreError(f"{at(i)}: return_{s} = {ret[i]:g} is not the sum of its rewards ({sums[i]:g})")
+        if logged.any():
+            rows = _element_rows(np.where(logged, n_steps, 0))
             vals = pc.list_flatten(lp).to_numpy(zero_copy_only=False).astype(float)
-            if np.isnan(vals).any() or (vals > 1e-12).any():
-                raise StoreError(f"{path}: behavior_logp holds a NaN or a positive log-probability")
+            bad = np.flatnonzero(~(np.isfinite(vals) & (vals <= LOGP_ROUNDING)))
+            if len(bad):
+                raise StoreError(
+                    f"{at(rows(bad[0]))}: behavior_logp holds {vals[bad[0]]}; a log-probability must be finite and ≤ 0 "
+                    "(NaN, -inf and positive values are not)"
+                )
         return table
+
+    def _reference_problems(
+        self, path: Path, table: pa.Table, policies: dict[str, Policy | None], broken: Collection[str] = ()
+    ) -> list[str]:
+        """Trials whose policy_id has no policy row, or whose spec-less policy lacks
+        behavior_logp (ids in ``broken``, whose policy file has a problem already said, pass)."""
+        out = []
+        for pid in pc.unique(table.column("policy_id")).to_pylist():
+            if pid not in policies and pid not in broken:
+                out.append(f"{path}: policy_id {pid!r} is not in {self.policies_dir}")
+        unlogged = table.column("behavior_logp").is_null().to_numpy(zero_copy_only=False)
+        if unlogged.any():
+            specless = pa.array([pid for pid, p in policies.items() if p is None], pa.string())
+            bad = unlogged & pc.is_in(table.column("policy_id"), value_set=specless).to_numpy(zero_copy_only=False)
+            if bad.any():
+                i = int(np.argmax(bad))
+                out.append(
+                    f"{_trial_at(path, table, i)}: policy {table.column('policy_id')[i].as_py()!r} has no spec, "
+                    "so the trial needs behavior_logp"
+                )
+        return out
+
+    def _read_trials(
+        self, policies: dict[str, Policy | None], problems: list[str] | None = None, broken: Collection[str] = ()
+    ) -> tuple[pa.Table, list[Path]]:
+        """Every trial file checked and concatenated, with each trial's file.
+
+        With ``problems`` given, problems are collected there (every file is read; see
+        :meth:`_reference_problems` for ``broken``); otherwise the first one raises.
+        """
+        def report(msgs: list[str]) -> None:
+            if msgs and problems is None:
+                raise StoreError(msgs[0])
+            if problems is not None:
+                problems.extend(msgs)
+
+        tables, files = [], []
+        seen: dict[str, Path] = {}
+        for path in self.trial_files():
+            try:
+                table = self._read_trial_file(path)
+            except IsReplayError as e:
+                report([str(e)])
+                continue
+            msgs = self._reference_problems(path, table, policies, broken)
+            for tid in table.column("trial_id").to_pylist():
+                if tid in seen:
+                    msgs.append(f"{path}: trial_id {tid} also appears in {seen[tid].name}")
+                seen[tid] = path
+            report(msgs[:1] + ([f"{path}: ... and {len(msgs) - 1} more problems"] if len(msgs) > 1 else []))
+            tables.append(table)
+            files += [path] * table.num_rows
+        table = pa.concat_tables(tables) if tables else trial_schema(self.info).empty_table()
+        return table, files
 
     def load(self, policies: dict[str, Policy | None] | None = None) -> ReplayData:
         """Read and validate every trial; returns :class:`ReplayData` for estimation."""
         policies = self.load_policies() if policies is None else policies
-        tables = []
-        seen: dict[str, Path] = {}
-        for path, table in self.iter_trial_tables():
-            for pid in pc.unique(table.column("policy_id")).to_pylist():
-                if pid not in policies:
-                    raise StoreError(f"{path}: policy_id {pid!r} is not in {self.policies_dir}")
-            ids = table.column("trial_id").to_pylist()
-            for tid in ids:
-                if tid in seen:
-                    raise StoreError(f"{path}: trial_id {tid} also appears in {seen[tid].name}")
-                seen[tid] = path
-            tables.append(table)
-        schema = trial_schema(self.info)
-        table = pa.concat_tables(tables) if tables else schema.empty_table()
+        table, _ = self._read_trials(policies)
         return self._replay_data(table, policies)
 
     def _replay_data(self, table: pa.Table, policies: dict[str, Policy | None]) -> ReplayData:
@@ -651,88 +947,282 @@ class Store:
         return data
 
     # ---------------------------------------------------------------- denominators cache
+    @cached_property
+    def _density_cache(self) -> DensityCache:
+        return DensityCache(self.cache_dir, self._fingerprint)
+
+    @property
+    def cache_notes(self) -> list[str]:
+        """One-line notes from the last :meth:`load`: a cache found corrupt and discarded
+        (its denominators recomputed), or a ``.cache`` that is a symbolic link. Empty when
+        the cache was valid, stale (the store changed) or missing. For callers to show."""
+        return self._density_cache.notes
+
     def _fingerprint(self) -> str:
-        h = hashlib.sha256()
-        for p in self.policy_files() + self.trial_files():
-            st = p.stat()
-            h.update(f"{p.parent.name}/{p.name}:{st.st_size}\n".encode())
-        return h.hexdigest()
+        """The cache key: SHA-256 over ``store.json`` and every policy and trial file's
+        name and bytes (:func:`isreplay.cache.content_key`), so any edit is seen."""
+        return content_key(self.path / "store.json", self.policy_files() + self.trial_files())
 
     def _cached_log_density(self, data: ReplayData) -> np.ndarray | None:
-        path = self.cache_dir / "log_density.npz"
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                if str(z["fingerprint"]) != self._fingerprint() or len(z["log_density"]) != data.n_trials:
-                    return None
-                return np.asarray(z["log_density"])
-        except (OSError, KeyError, ValueError):
-            return None
+        return self._density_cache.read(data.n_trials)
 
     def save_cache(self, data: ReplayData) -> None:
-        """Persist the mixture denominators of ``data`` (cheap to recompute; best effort)."""
-        try:
-            self.cache_dir.mkdir(exist_ok=True)
-            ld = data.log_density
-            fp = self._fingerprint()
-            _atomic_write(self.cache_dir / "log_density.npz", lambda tmp: _save_npz(tmp, fingerprint=np.array(fp), log_density=ld))
-        except OSError:
-            pass
+        """Persist the mixture denominators of ``data`` (cheap to recompute; best effort).
+
+        Saved only if the store's files are unchanged since ``data`` was loaded."""
+        self._density_cache.write(data.log_density, _atomic_write)
+
+    def _link_problems(self) -> list[str]:
+        """Every symbolic link (and non-file trial or policy entry) in the store, as problems."""
+        problems = []
+        for p in (self.path / "store.json", self.policies_dir, self.trials_dir, self.cache_dir, self.cache_dir / "log_density.npz"):
+            if p.is_symlink():
+                problems.append(_link_message(p, self.path))
+        for d in (self.policies_dir, self.trials_dir):
+            if d.is_dir() and not d.is_symlink():
+                for e in sorted(os.scandir(d), key=lambda e: e.name):
+                    if e.name.startswith(".") or not e.name.endswith(".parquet"):
+                        continue
+                    if e.is_symlink():
+                        problems.append(_link_message(Path(e.path), self.path))
+                    elif not e.is_file(follow_symlinks=False):
+                        problems.append(f"{e.path}: is not a regular file")
+        return problems
 
     # ---------------------------------------------------------------- validation
     def validate(self) -> list[str]:
-        """Check every file; returns the problems found (empty when the store is valid)."""
+        """Check every file against ``schemas/``; returns the problems found (empty when valid).
+
+        Beyond what every read checks (:meth:`load`): each spec'd policy id is the hash
+        of its canonical spec (:func:`policy_id_for`), and each trial is possible under
+        its own behaviour policy, whose spec agrees with any ``behavior_logp`` logged.
+        """
+        if links := self._link_problems():
+            return links
         problems: list[str] = []
-        policies: dict[str, Policy | None] = {}
-        try:
-            policies = self.load_policies()
-        except IsReplayError as e:
-            problems.append(str(e))
-        seen: dict[str, Path] = {}
-        for path in self.trial_files():
+        specs: dict[str, tuple[str | None, Path]] = {}
+        broken: set[str] = set()  # ids (file names) of policy files with a problem
+        for path in self.policy_files():
             try:
-                table = self._read_trial_file(path)
+                ((pid, spec),) = self._read_policy_file(path).items()
             except IsReplayError as e:
                 problems.append(str(e))
+                broken.add(path.stem)
                 continue
-            for pid in pc.unique(table.column("policy_id")).to_pylist():
-                if pid not in policies:
-                    problems.append(f"{path}: policy_id {pid!r} is not in {self.policies_dir}")
-            for tid in table.column("trial_id").to_pylist():
-                if tid in seen:
-                    problems.append(f"{path}: trial_id {tid} also appears in {seen[tid].name}")
-                seen[tid] = path
+            if pid in specs and specs[pid][0] != spec:
+                problems.append(f"{path}: policy id {pid!r} also appears in {specs[pid][1].name} with another spec")
+            specs[pid] = (spec, path)
+        policies: dict[str, Policy | None] = {}
+        for pid, (spec, path) in specs.items():
+            try:
+                policies[pid] = self._policy_from_text(pid, spec, path)
+            except IsReplayError as e:
+                problems.append(str(e))
+                broken.add(pid)
+                continue
+            problem = None if spec is None else _policy_id_problem(pid, spec)
+            if problem:
+                problems.append(f"{path}: {problem}")
+        table, files = self._read_trials(policies, problems, broken)
         if not problems:
             try:
-                data = self.load(policies)
-                data._log_density = None
-                _ = data.log_density  # trials impossible under their own behaviour policy
+                data = self._replay_data(table, policies)
             except IsReplayError as e:
                 problems.append(f"{self.path}: {e}")
+            else:
+                problems += _own_policy_problems(data, files)
         return problems
 
 
-def _save_npz(tmp: str, **arrays: Any) -> None:
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
+def _policy_id_problem(pid: str, spec: str) -> str | None:
+    """Why ``pid`` is not the id of the stored spec text ``spec``, or None."""
+    canonical = canonical_spec(json.loads(spec))
+    if spec != canonical:
+        return (
+            f"spec of policy {pid!r} is not in canonical form (sorted keys, no spaces, "
+            f"Python's number format; see schemas/README.md): expected {_short(canonical)}"
+        )
+    expected = policy_id_for(json.loads(spec))
+    if pid != expected:
+        return f"policy id {pid!r} is not the hash of its spec ({expected}; see schemas/README.md)"
+    return None
+
+
+def _own_policy_problems(data: ReplayData, files: Sequence[Path]) -> list[str]:
+    """Trials impossible under their own behaviour policy, or whose logged
+    ``behavior_logp`` disagrees with its spec (Σₜ log π(aₜ|…) vs log A(h, π), to 1e-9).
+
+    One ``log_likelihood`` call per policy on its own trials: O(total steps).
+    """
+    out = []
+    for j, policy in enumerate(data.policies):
+        idx = np.flatnonzero(data.policy_index == j)
+        if policy is None or not len(idx):
+            continue
+        ll = np.asarray(policy.log_likelihood(data.batch.subset(idx)), dtype=float)
+        pid = data.policy_ids[j]
+
+        def name(k: int) -> str:
+            i = int(idx[k])
+            return f"{files[i]}: trial {data.trial_ids[i]}"
+
+        def more(bad: np.ndarray) -> str:
+            return f" (and {len(bad) - 1} more trials of this policy)" if len(bad) > 1 else ""
+
+        bad = np.flatnonzero(~np.isfinite(ll))
+        if len(bad):
+            out.append(
+                f"{name(bad[0])}: impossible under its own behaviour policy {pid} "
+                f"(a logged action has probability zero){more(bad)}"
+            )
+        if data.logged_logp is not None:
+            logged = data.logged_logp[idx]
+            diff = np.abs(logged - ll)
+            bad = np.flatnonzero(~np.isnan(logged) & np.isfinite(ll) & ~(diff <= LOGP_TOLERANCE * np.maximum(1.0, np.abs(ll))))
+            if len(bad):
+                k = bad[0]
+                out.append(
+                    f"{name(k)}: behavior_logp sums to {logged[k]:.12g} but its policy {pid} gives "
+                    f"{ll[k]:.12g} (tolerance {LOGP_TOLERANCE:g}){more(bad)}"
+                )
+    return out
 
 
 def _cast_is_lossless(src: pa.DataType, dst: pa.DataType) -> bool:
-    """Integer widths and large/small list variants may differ; floats must not become ints."""
-    def base(t: pa.DataType) -> pa.DataType:
-        while pa.types.is_list(t) or pa.types.is_large_list(t) or pa.types.is_fixed_size_list(t):
-            t = t.value_type
-        return t
+    """Whether a column of type ``src`` may be cast to ``dst`` (the values then decide).
 
-    s, d = base(src), base(dst)
-    if pa.types.is_integer(d):
-        return pa.types.is_integer(s)
-    if pa.types.is_floating(d):
-        return pa.types.is_floating(s) or pa.types.is_integer(s)
-    if pa.types.is_string(d):
-        return pa.types.is_string(s) or pa.types.is_large_string(s)
-    if pa.types.is_timestamp(d):
-        return pa.types.is_timestamp(s)
+    List layouts (list, large_list, fixed_size_list, list views), string layouts
+    (string, large_string, string_view, dictionary-encoded, UTF-8 binary), integer
+    widths and signedness, float widths, and integers into doubles may differ: the
+    cast is pyarrow's safe cast, which fails on any value it would change. Floats
+    never become integers, nor lists scalars; a column of nulls takes any type.
+    """
+    if pa.types.is_null(src):
+        return True
+    if pa.types.is_dictionary(src):
+        src = src.value_type
+    src_list, dst_list = _is_list_like(src), _is_list_like(dst)
+    if src_list or dst_list:
+        return src_list and dst_list and _cast_is_lossless(src.value_type, dst.value_type)
+    if pa.types.is_integer(dst):
+        return pa.types.is_integer(src)
+    if pa.types.is_floating(dst):
+        return pa.types.is_floating(src) or pa.types.is_integer(src)
+    if pa.types.is_string(dst):
+        return any(
+            check(src)
+            for check in (
+                pa.types.is_string, pa.types.is_large_string, pa.types.is_binary, pa.types.is_large_binary,
+                getattr(pa.types, "is_string_view", _never), getattr(pa.types, "is_binary_view", _never),
+            )
+        )
+    if pa.types.is_timestamp(dst):
+        return pa.types.is_timestamp(src)
     return False
+
+
+def _never(t: pa.DataType) -> bool:
+    return False
+
+
+def _is_list_like(t: pa.DataType) -> bool:
+    return any(
+        check(t)
+        for check in (
+            pa.types.is_list, pa.types.is_large_list, pa.types.is_fixed_size_list,
+            getattr(pa.types, "is_list_view", _never), getattr(pa.types, "is_large_list_view", _never),
+        )
+    )
+
+
+LOGP_ROUNDING = 1e-12  # behavior_logp may exceed 0 by this much (rounding of log 1)
+
+
+def _read_parquet(path: Path) -> pa.Table:
+    try:
+        return pq.read_table(path)
+    except Exception as e:  # pyarrow raises several types for corrupt files
+        raise StoreError(f"{path}: unreadable Parquet file ({_first_line(e)})") from None
+
+
+def _check_file_version(path: Path, schema: pa.Schema) -> None:
+    """A Parquet file's ``isreplay_schema_version`` key-value metadata: the string "1".
+
+    Absent counts as version 1 (polars and DuckDB drop the metadata when they rewrite
+    a file); a newer version is refused, as is any other value.
+    """
+    raw = (schema.metadata or {}).get(FILE_VERSION_KEY)
+    if raw is None or raw == str(SCHEMA_VERSION).encode():
+        return
+    text = raw.decode("utf-8", "replace")
+    if re.fullmatch(r"[0-9]{1,9}", text) and int(text) > SCHEMA_VERSION:
+        raise StoreError(
+            f"{path}: isreplay_schema_version {text} is newer than this isreplay supports ({SCHEMA_VERSION}); upgrade isreplay"
+        )
+    raise StoreError(f"{path}: isreplay_schema_version {_short(text)} is not one this isreplay reads ('{SCHEMA_VERSION}')")
+
+
+def _conform(path: Path, table: pa.Table, expected: pa.Schema, optional: Sequence[str]) -> pa.Table:
+    """``table``'s columns of ``expected``, cast losslessly to its types (other columns dropped).
+
+    Other writers store the same values under other Arrow types (polars: large_list
+    and large_string; DuckDB: other nullability flags; narrower or unsigned integers,
+    integer rewards); the cast is pyarrow's safe cast, which fails rather than change
+    a value (an unsigned value above 2⁶³ − 1, an integer beyond 2⁵³ into a double).
+    """
+    names = table.column_names
+    arrays = []
+    for f in expected:
+        count = names.count(f.name)
+        if count == 0:
+            if f.name in optional:
+                arrays.append(pa.nulls(table.num_rows, f.type))
+                continue
+            raise StoreError(f"{path}: column '{f.name}' is missing")
+        if count > 1:
+            raise StoreError(f"{path}: column '{f.name}' appears {count} times")
+        col = table.column(f.name)
+        if not col.type.equals(f.type):
+            if not _cast_is_lossless(col.type, f.type):
+                raise StoreError(f"{path}: column '{f.name}' has type {col.type}, expected {f.type}")
+            try:
+                col = col.cast(f.type)
+            except pa.ArrowException as e:
+                raise StoreError(
+                    f"{path}: column '{f.name}' has type {col.type}, expected {f.type}, "
+                    f"and a value does not convert exactly ({_first_line(e)})"
+                ) from None
+        elif pa.types.is_string(f.type):
+            try:
+                col.validate(full=True)  # Parquet readers do not check UTF-8
+            except pa.ArrowException:
+                raise StoreError(f"{path}: column '{f.name}' holds a string that is not UTF-8") from None
+        arrays.append(col)
+    return pa.Table.from_arrays(arrays, schema=expected)
+
+
+def _strings(path: Path, table: pa.Table, name: str) -> list[str | None]:
+    try:
+        return table.column(name).to_pylist()
+    except UnicodeDecodeError:
+        raise StoreError(f"{path}: column '{name}' holds a string that is not UTF-8") from None
+
+
+def _first_true(mask: pa.ChunkedArray | pa.Array) -> int:
+    return int(np.flatnonzero(mask.to_numpy(zero_copy_only=False))[0])
+
+
+def _element_rows(lengths: np.ndarray):
+    """A function from the index of a flattened list element to the row holding it."""
+    return lambda k: int(np.searchsorted(np.cumsum(lengths), k, side="right"))
+
+
+def _trial_at(path: Path, table: pa.Table, row: int) -> str:
+    """``"<file>: trial <trial_id>"`` of a row, for messages."""
+    tid = table.column("trial_id")[int(row)].as_py()
+    if tid is None:
+        return f"{path}: row {row}"
+    return f"{path}: trial {tid if len(tid) <= 64 else tid[:61] + '...'}"
 
 
 def _safe_name(pid: str) -> str:
