@@ -26,14 +26,23 @@ from typing import Sequence
 import numpy as np
 
 from isreplay.data import TrialBatch
-from isreplay.errors import EstimationError
-from isreplay.policies.base import Policy
+from isreplay.errors import EstimationError, PolicyError
+from isreplay.policies.base import Policy, support_of
 
 #: trials per chunk when summing weights; bounds the memory of one pass.
 DEFAULT_CHUNK_TRIALS = 65_536
 #: largest block of (trial, behaviour policy) log-likelihoods held at once; blocks of a
 #: few million doubles stay in cache-friendly sizes and bound memory.
 DEFAULT_BLOCK_ELEMENTS = 2_000_000
+
+#: An estimate "rests on a handful of trials" when its effective sample size is below
+#: LOW_ESS, or below LOW_ESS_FRACTION of the trials, or when one trial carries more
+#: than MAX_WEIGHT_SHARE of the normalised weight, or when a source's weighted returns
+#: rest on an effective sample size below LOW_ESS (:meth:`WeightSums.return_ess`;
+#: :meth:`Estimate.low_ess_rules`).
+LOW_ESS = 10.0
+LOW_ESS_FRACTION = 0.01
+MAX_WEIGHT_SHARE = 0.5
 
 
 # --------------------------------------------------------------------------- math
@@ -73,7 +82,8 @@ class WeightSums:
     """Sufficient sums of importance weights over a set of trials, scaled by exp(−m).
 
     With lw the log-weights, m = max lw, e = exp(lw − m), R the ``[n, K]`` returns:
-    s0 = Σ e, s1 = Σ e R, s2 = Σ e², s2r = Σ e² R, s2rr = Σ e² R², n = trial count.
+    s0 = Σ e, s1 = Σ e R, s2 = Σ e², s2r = Σ e² R, s2rr = Σ e² R², n = trial count,
+    s1abs = Σ e |R| (for the return-weighted effective sample size).
     :meth:`combine` merges two chunks exactly (rescaling to the larger m).
     """
 
@@ -84,11 +94,12 @@ class WeightSums:
     s2r: np.ndarray
     s2rr: np.ndarray
     n: int
+    s1abs: np.ndarray | None = None
 
     @classmethod
     def empty(cls, n_sources: int) -> "WeightSums":
         z = np.zeros(n_sources)
-        return cls(-np.inf, 0.0, z, 0.0, z, z, 0)
+        return cls(-np.inf, 0.0, z, 0.0, z, z, 0, z)
 
     @classmethod
     def from_log_weights(cls, log_w: np.ndarray, returns: np.ndarray) -> "WeightSums":
@@ -98,16 +109,18 @@ class WeightSums:
         m = float(np.max(log_w))
         if m == -np.inf:
             z = np.zeros(n_sources)
-            return cls(-np.inf, 0.0, z, 0.0, z, z, len(log_w))
+            return cls(-np.inf, 0.0, z, 0.0, z, z, len(log_w), z)
         e = np.exp(log_w - m)
         e2 = e * e
-        return cls(m, float(e.sum()), e @ returns, float(e2.sum()), e2 @ returns, e2 @ (returns**2), len(log_w))
+        return cls(m, float(e.sum()), e @ returns, float(e2.sum()), e2 @ returns, e2 @ (returns**2), len(log_w),
+                   e @ np.abs(returns))
 
     def combine(self, other: "WeightSums") -> "WeightSums":
         if other.m == -np.inf:
-            return WeightSums(self.m, self.s0, self.s1, self.s2, self.s2r, self.s2rr, self.n + other.n)
+            return WeightSums(self.m, self.s0, self.s1, self.s2, self.s2r, self.s2rr, self.n + other.n, self.s1abs)
         if self.m == -np.inf:
-            return WeightSums(other.m, other.s0, other.s1, other.s2, other.s2r, other.s2rr, self.n + other.n)
+            return WeightSums(other.m, other.s0, other.s1, other.s2, other.s2r, other.s2rr, self.n + other.n,
+                              other.s1abs)
         m = max(self.m, other.m)
         a, b = np.exp(self.m - m), np.exp(other.m - m)
         a2, b2 = a * a, b * b
@@ -119,6 +132,7 @@ class WeightSums:
             a2 * self.s2r + b2 * other.s2r,
             a2 * self.s2rr + b2 * other.s2rr,
             self.n + other.n,
+            None if self.s1abs is None or other.s1abs is None else a * self.s1abs + b * other.s1abs,
         )
 
     # ----------------------------------------------------------------- results
@@ -144,6 +158,22 @@ class WeightSums:
     def ess(self) -> float:
         """Effective sample size (Σ w)² / Σ w² (the same for both estimators)."""
         return self.s0**2 / self.s2
+
+    def return_ess(self) -> np.ndarray:
+        """Per source, the effective sample size of eq. 2.2's numerator Σ w R:
+        (Σ w |R|)² / Σ w² R² (``nan`` where every weighted return is zero). It is small
+        when a few trials carry the weighted returns even if the weights themselves are
+        spread, e.g. a rare success that the target reaches by other paths."""
+        if self.s1abs is None:
+            return np.full_like(self.s1, np.nan)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(self.s2rr > 0, self.s1abs**2 / np.where(self.s2rr > 0, self.s2rr, 1.0), np.nan)
+
+    def max_weight_share(self) -> float:
+        """max w̃ = max w / Σ w, the largest normalised weight: the scaled weights are
+        e = exp(lw − m) with m the largest log-weight, so the largest e is 1 and its
+        share is 1 / s0 (:meth:`combine` rescales to the larger m and keeps this)."""
+        return 1.0 / self.s0
 
     def sum_sq_unnormalized(self) -> float:
         """Σ (wⁱ / n)²: the squared weights eq. 2.1 applies to the returns."""
@@ -189,6 +219,7 @@ class ReplayData:
     trial_ids: Sequence[str] | None = None
     chunk_policies: int | None = None
     _log_density: np.ndarray | None = field(default=None, repr=False)
+    _returns_ok: bool = field(default=False, repr=False)
 
     def __post_init__(self) -> None:
         self.policy_index = np.asarray(self.policy_index, dtype=np.int64)
@@ -236,9 +267,44 @@ class ReplayData:
         log-probability (a per-trial weight). The combination stays unbiased: each
         group's terms have expectation R(π) per trial.
         """
+        self.check_returns()
         if self._log_density is None:
             self._log_density = compute_log_density(self)
         return self._log_density
+
+    def check_returns(self) -> None:
+        """Raise :class:`EstimationError` unless every trial's return is finite.
+
+        A weight of 0 times an infinite return is NaN, and an infinite return makes
+        every estimate infinite: neither is a number to report. Checked once.
+        """
+        if self._returns_ok:
+            return
+        finite = np.isfinite(self.batch.returns)
+        if not finite.all():
+            i, k = (int(v) for v in np.argwhere(~finite)[0])
+            name = f"trial {self.trial_ids[i]}" if self.trial_ids is not None else f"trial {i}"
+            raise EstimationError(
+                f"{name} has a non-finite return ({self.batch.returns[i, k]}) for source "
+                f"{self.batch.sources[k]!r}: no estimate can use it"
+            )
+        self._returns_ok = True
+
+    @cached_property
+    def behaviour_indices(self) -> np.ndarray:
+        """The distinct spec'd behaviour policies that have trials (indices into ``policies``).
+
+        A policy row without trials (left by a writer that died between the policy file
+        and its first trial file) is not a behaviour policy: it enters neither the
+        mixture denominators nor the support check.
+        """
+        return np.unique(self.policy_index[~self.propensity_trials])
+
+    @cached_property
+    def coverage(self) -> "Coverage":
+        """What the behaviour policies with trials can do where the data goes (cached;
+        it does not depend on the target). See :func:`behaviour_coverage`."""
+        return behaviour_coverage(self)
 
 
 def _group_by_class(policies: Sequence[Policy], index: np.ndarray):
@@ -292,13 +358,116 @@ def compute_log_density(data: ReplayData) -> np.ndarray:
     return out
 
 
+# --------------------------------------------------------------------------- support
+@dataclass(frozen=True)
+class Coverage:
+    """The actions the behaviour policies with trials can take where the data goes.
+
+    ``observations``: the distinct observations the stored trials visit (``[N]`` int,
+    or ``[N, d]`` for a continuous space), ``None`` when ``covered`` is ``None``;
+    ``covered``: ``[N, A]`` bool, some behaviour policy can take a at that observation
+    (in a reachable memory state), or ``None`` when every action is covered at every
+    observation (then no target can violate support); ``notes``: what could not be
+    checked.
+    """
+
+    observations: np.ndarray | None
+    covered: np.ndarray | None
+    notes: tuple[str, ...] = ()
+
+
+def visited_observations(batch: TrialBatch) -> np.ndarray:
+    """The distinct observations of a batch: ``[N]`` ints, or ``[N, d]`` unique rows."""
+    if batch.is_discrete:
+        return np.flatnonzero(np.bincount(batch.observations, minlength=batch.n_observations))
+    return np.unique(batch.observations, axis=0)
+
+
+def behaviour_coverage(data: ReplayData) -> Coverage:
+    """The union of the supports of the spec'd behaviour policies with trials, at the
+    observations the stored trials visit (thesis §2.4: the mixture denominator p̄(h)
+    is positive wherever some behaviour policy gives h positive probability).
+
+    Support is a property of (observation, action) pairs: a finite-state controller
+    covers (x, a) when π_a(x, m, a) > 0 in some memory state m reachable from p(m_0)
+    through moves at the visited observations; a mixture, when one of its components
+    of positive weight does; a Boltzmann policy covers every action everywhere.
+
+    Trials known only by their logged propensities are weighted by their own
+    behaviour policy (:attr:`ReplayData.log_density`), so that policy alone would have
+    to cover the target, and its support is unknown: a logged action shows that it
+    could take that action, never that it could not take another. Those trials are
+    not checked (a note says so), and their logged actions do not cover anything for
+    the spec'd trials, whose mixture denominators do not include them.
+    """
+    notes = []
+    n_prop = int(data.propensity_trials.sum())
+    if n_prop:
+        notes.append(
+            f"support not checked for the {n_prop} trial(s) known only by logged propensities: their "
+            "behaviour policies are unknown, and each must give positive probability to every action "
+            "the target can take for the estimate to be unbiased"
+        )
+    behaviours = [data.policies[j] for j in data.behaviour_indices]
+    if not behaviours:
+        return Coverage(None, None, tuple(notes))
+    batch = data.batch
+    try:
+        if not batch.is_discrete and any(b.has_full_support() for b in behaviours):
+            return Coverage(None, None, tuple(notes))
+        obs = visited_observations(batch)
+        covered = support_of(behaviours, obs, batch.n_actions)
+    except PolicyError as e:
+        notes.append(f"support not checked: the behaviour policies' supports are unknown ({e})")
+        return Coverage(None, None, tuple(notes))
+    if covered.all():
+        return Coverage(None, None, tuple(notes))
+    return Coverage(obs, covered, tuple(notes))
+
+
+def check_support(target: Policy, data: ReplayData) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """``(violations, notes)``: observation-action pairs the target can take but no
+    behaviour policy with trials can, at the observations the stored trials visit.
+
+    Where the behaviour mixture gives a history probability zero and the target does
+    not, no logged trial can represent it and both estimators are biased. The target's
+    support comes from its action probabilities at those observations, in the memory
+    states it can reach there (:meth:`Policy.support_at`), whatever its class.
+    """
+    cov = data.coverage
+    if cov.covered is None:
+        return (), cov.notes
+    try:
+        tgt = support_of([target], cov.observations, data.batch.n_actions)
+    except PolicyError as e:
+        return (), cov.notes + (f"support not checked: the target's support is unknown ({e})",)
+    bad = np.argwhere(tgt & ~cov.covered)
+    return tuple(f"observation {_observation_name(cov.observations[i])}, action {a}" for i, a in bad), cov.notes
+
+
+def support_violations(target: Policy, data: ReplayData) -> tuple[str, ...]:
+    """The violations of :func:`check_support`."""
+    return check_support(target, data)[0]
+
+
+def _observation_name(x: np.ndarray) -> str:
+    if np.ndim(x) == 0:
+        return str(int(x))
+    return "[" + ", ".join(f"{v:g}" for v in np.asarray(x).ravel()) + "]"
+
+
 # --------------------------------------------------------------------------- results
 @dataclass(frozen=True)
 class SourceEstimate:
+    """One source's estimate; ``nan`` marks an undefined number (0/0 when every weight
+    is zero), written as ``null`` by :meth:`Estimate.to_dict`."""
+
     value: float
     stderr: float
     ess: float
     sum_sq_weights: float
+    max_weight_share: float = float("nan")
+    return_ess: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -311,6 +480,11 @@ class Estimate:
     n_propensity_trials: int = 0
     support_violations: tuple[str, ...] = ()
     degenerate: bool = False
+    #: what could not be checked (support of propensity-only trials, classes without
+    #: a support), said in :meth:`to_dict`'s ``notes``
+    unchecked: tuple[str, ...] = ()
+    #: other things the reader must know (e.g. a discarded cache), said first in ``notes``
+    remarks: tuple[str, ...] = ()
 
     def value(self, source: str | None = None) -> float:
         if source is None:
@@ -319,58 +493,79 @@ class Estimate:
             source = next(iter(self.sources))
         return self.sources[source].value
 
-    def to_dict(self) -> dict:
-        notes = []
+    def low_ess_rules(self) -> tuple[str, ...]:
+        """The rules by which the estimate rests on a handful of trials (empty if none):
+        ESS < :data:`LOW_ESS`, ESS < :data:`LOW_ESS_FRACTION` · n,
+        max w̃ > :data:`MAX_WEIGHT_SHARE` (ESS and max w̃ are the same for every source),
+        or a source's return-weighted ESS (Σ w|R|)²/Σ w²R² < :data:`LOW_ESS`."""
+        if self.degenerate or not self.sources:
+            return ()
+        s = next(iter(self.sources.values()))
+        rules = []
+        if s.ess < LOW_ESS:
+            rules.append(f"ESS < {LOW_ESS:g}")
+        if s.ess < LOW_ESS_FRACTION * self.n_trials:
+            rules.append(f"ESS < {LOW_ESS_FRACTION:.0%} of the {self.n_trials} trials")
+        if s.max_weight_share > MAX_WEIGHT_SHARE:
+            rules.append(f"one trial carries more than {MAX_WEIGHT_SHARE:.0%} of the weight")
+        low_r = [k for k, e in self.sources.items() if np.isfinite(e.return_ess) and e.return_ess < LOW_ESS]
+        if low_r:
+            rules.append("the weighted returns of " + ", ".join(
+                f"{k} rest on ESS {self.sources[k].return_ess:.3g}" for k in low_r) + f" < {LOW_ESS:g}")
+        return tuple(rules)
+
+    def notes(self) -> list[str]:
+        """Everything a reader of the number must know, one sentence each."""
+        notes = list(self.remarks)
         if self.n_propensity_trials:
             notes.append(
                 f"{self.n_propensity_trials} trial(s) have no behaviour spec and use per-trial "
                 "weights from their logged log-probabilities"
             )
         if self.support_violations:
-            notes.append("support violation: the target takes actions no behaviour policy could take; the estimate is biased")
+            shown = "; ".join(self.support_violations[:5])
+            more = len(self.support_violations) - 5
+            if more > 0:
+                shown += f"; and {more} more (all in support_violations)"
+            notes.append(
+                f"support violation at {shown}: the target can take these actions where no behaviour policy "
+                "with trials could; the estimate is biased"
+            )
+        notes.extend(self.unchecked)
         if self.degenerate:
-            notes.append("every importance weight is zero: the target cannot have produced any logged trial")
+            notes.append(
+                "every importance weight is zero: the target cannot have produced any logged trial, so the "
+                "estimate is undefined (0/0) and its numbers are null"
+            )
+        rules = self.low_ess_rules()
+        if rules:
+            s = next(iter(self.sources.values()))
+            notes.append(
+                f"low effective sample size: the estimate rests on a handful of trials (ESS {s.ess:.3g} of "
+                f"{self.n_trials} trials; the largest weight carries {s.max_weight_share:.1%} of the total; "
+                f"rule: {'; '.join(rules)})"
+            )
+        return notes
+
+    def to_dict(self) -> dict:
+        """A JSON-able summary; undefined numbers (``nan``, ±inf) are ``None`` (null),
+        with the reason in ``notes``."""
         return {
             "n_trials": self.n_trials,
             "estimator": self.estimator,
-            "sources": {k: vars(v).copy() for k, v in self.sources.items()},
+            "sources": {k: {f: _finite_or_none(v) for f, v in vars(e).items()} for k, e in self.sources.items()},
             "weights": {
                 "mixture_trials": self.n_trials - self.n_propensity_trials,
                 "per_trial_propensity_trials": self.n_propensity_trials,
             },
             "support_violations": list(self.support_violations),
-            "notes": notes,
+            "notes": self.notes(),
         }
 
 
-def support_violations(target: Policy, behaviours: Sequence[Policy | None]) -> tuple[str, ...]:
-    """Observation-action pairs the target can take but no behaviour policy can.
-
-    Where the behaviour mixture gives a history probability zero and the target does
-    not, no logged trial can represent it and both estimators are biased. Checked from
-    the policies' action supports (``None`` = every action possible).
-    """
-    try:
-        tgt = target.action_support()
-    except Exception:  # policy classes without a discrete form: full support assumed
-        return ()
-    if tgt is None:
-        return ()
-    covered = np.zeros_like(tgt, dtype=bool)
-    for b in behaviours:
-        if b is None:
-            return ()  # an unknown behaviour policy may cover anything
-        try:
-            s = b.action_support()
-        except Exception:
-            return ()
-        if s is None:
-            return ()
-        if s.shape != tgt.shape:
-            return ()
-        covered |= s
-    bad = np.argwhere(tgt & ~covered)
-    return tuple(f"observation {x}, action {a}" for x, a in bad)
+def _finite_or_none(v: float) -> float | None:
+    v = float(v)
+    return v if np.isfinite(v) else None
 
 
 @dataclass(frozen=True)
@@ -406,20 +601,25 @@ class MixtureEstimator:
         if data.n_trials == 0:
             raise EstimationError("no trials to estimate from")
         sums = self.weight_sums(target, data)
-        violations = support_violations(target, data.policies)
+        violations, unchecked = check_support(target, data)
         sources = {}
         if sums.degenerate:
+            # eq. 2.2 is 0/0; eq. 2.1 is exactly 0 but says nothing: both flagged degenerate
             nan = float("nan")
             for k in data.batch.sources:
-                sources[k] = SourceEstimate(0.0 if not self.normalized else nan, nan, 0.0, nan)
+                sources[k] = SourceEstimate(0.0 if not self.normalized else nan, nan, 0.0, nan, nan)
         else:
             if self.normalized:
                 vals, errs, ssq = sums.normalized(), sums.stderr_normalized(), sums.sum_sq_normalized()
             else:
                 vals, errs, ssq = sums.unnormalized(), sums.stderr_unnormalized(), sums.sum_sq_unnormalized()
-            ess = sums.ess()
+            ess, share, ress = sums.ess(), sums.max_weight_share(), sums.return_ess()
+            if not (np.all(np.isfinite(vals)) and np.isfinite(ess)):
+                # returns are finite (ReplayData.check_returns), so a NaN log-likelihood
+                raise EstimationError("the target's importance weights are not numbers (NaN log-likelihood)")
             for k, name in enumerate(data.batch.sources):
-                sources[name] = SourceEstimate(float(vals[k]), float(errs[k]), float(ess), float(ssq))
+                sources[name] = SourceEstimate(float(vals[k]), float(errs[k]), float(ess), float(ssq), float(share),
+                                               float(ress[k]))
         return Estimate(
             self.name,
             data.n_trials,
@@ -427,6 +627,7 @@ class MixtureEstimator:
             n_propensity_trials=int(data.propensity_trials.sum()),
             support_violations=violations,
             degenerate=sums.degenerate,
+            unchecked=unchecked,
         )
 
 

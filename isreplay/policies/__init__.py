@@ -39,23 +39,45 @@ def policy_from_spec(spec: Any, **context: Any) -> Policy:
     if not isinstance(spec, dict):
         raise PolicyError(f"a policy spec must be a JSON object, got {type(spec).__name__}")
     kind = spec.get("class")
+    known = ", ".join(sorted(POLICY_CLASSES))
+    if kind is not None and not isinstance(kind, str):
+        raise PolicyError(f"a policy spec's 'class' must be a string (one of {known}), got {type(kind).__name__}")
     if kind not in POLICY_CLASSES:
-        known = ", ".join(sorted(POLICY_CLASSES))
         raise PolicyError(f"unknown policy class {kind!r} (known: {known})")
-    return POLICY_CLASSES[kind].from_spec(spec, **context)
+    try:
+        return POLICY_CLASSES[kind].from_spec(spec, **context)
+    except RecursionError:  # a guard: nesting is bounded (spec.MAX_NESTING) before this
+        raise PolicyError("the spec is nested too deeply to read") from None
+
+
+def _no_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict:
+    out: dict = {}
+    for k, v in pairs:
+        if k in out:
+            raise PolicyError(f"key {k!r} appears twice in one object")
+        out[k] = v
+    return out
 
 
 def load_policy(path: str | Path, **context: Any) -> Policy:
-    """Read a policy spec from a JSON file."""
+    """Read a policy spec from a JSON file (UTF-8; strict JSON, no repeated keys)."""
     path = Path(path)
     try:
-        text = path.read_text()
+        raw = path.read_bytes()
     except OSError as e:
         raise PolicyError(f"{path}: cannot read policy file ({e.strerror})") from None
     try:
-        spec = json.loads(text)
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise PolicyError(f"{path}: not UTF-8 text (byte 0x{raw[e.start]:02x} at offset {e.start})") from None
+    try:
+        spec = json.loads(text, object_pairs_hook=_no_duplicate_keys)
     except json.JSONDecodeError as e:
         raise PolicyError(f"{path}: not valid JSON ({e.msg} at line {e.lineno})") from None
+    except RecursionError:
+        raise PolicyError(f"{path}: JSON nested too deeply to read") from None
+    except PolicyError as e:
+        raise PolicyError(f"{path}: not valid JSON ({e})") from None
     try:
         return policy_from_spec(spec, **context)
     except PolicyError as e:

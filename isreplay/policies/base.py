@@ -138,6 +138,78 @@ def project_floored_simplex_rows(v: np.ndarray, floor: float) -> np.ndarray:
     return np.maximum(u - tau[:, None], 0.0) + floor
 
 
+# ---------------------------------------------------------------------- support
+#: Largest boolean block (policies x observations x memory x actions) held at once by
+#: :func:`controller_union_support`.
+SUPPORT_BLOCK_ELEMENTS = 1 << 22
+
+
+def reachable_memory(initial: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """``[P, M]`` bool: the memory states each of P controllers can be in.
+
+    ``initial`` ``[P, M]`` marks p(m_0) > 0; ``steps`` ``[P, M, M]`` marks the moves
+    m → m' with π_m(x, m, m') > 0 at some observation x the agent may see. The
+    closure R = ∪_k initial · stepsᵏ takes at most M − 1 rounds of boolean products.
+    """
+    reach = np.asarray(initial, dtype=bool).copy()
+    step = np.asarray(steps, dtype=np.float64)
+    for _ in range(max(reach.shape[1] - 1, 0)):
+        nxt = reach | (np.einsum("pm,pmn->pn", reach.astype(np.float64), step) > 0)
+        if (nxt == reach).all():
+            break
+        reach = nxt
+    return reach
+
+
+def controller_union_support(
+    action_probs: np.ndarray, memory_probs: np.ndarray, initial_memory: np.ndarray, observations: np.ndarray
+) -> np.ndarray:
+    """``[N, A]`` bool: can any of P controllers take action a at ``observations[i]``?
+
+    ``action_probs`` ``[P, X, M, A]``, ``memory_probs`` ``[P, X, M, M]``,
+    ``initial_memory`` ``[P, M]`` (thesis §3.1.2), ``observations`` ``[N]`` the
+    distinct observations the agent may see. A controller can take a at x when
+    π_a(x, m, a) > 0 in some memory state m reachable from p(m_0) through moves
+    π_m(x', m, m') > 0 at the observations x' given (:func:`reachable_memory`).
+    Policies are processed in blocks of :data:`SUPPORT_BLOCK_ELEMENTS`.
+    """
+    obs = np.asarray(observations, dtype=np.int64)
+    p_n, _, m_n, a_n = action_probs.shape
+    out = np.zeros((len(obs), a_n), dtype=bool)
+    step = max(1, SUPPORT_BLOCK_ELEMENTS // max(1, len(obs) * m_n * max(a_n, m_n)))
+    for s in range(0, p_n, step):
+        sl = slice(s, s + step)
+        moves = (memory_probs[sl][:, obs] > 0).any(axis=1)  # [p, M, M]
+        reach = reachable_memory(initial_memory[sl] > 0, moves)  # [p, M]
+        can = (action_probs[sl][:, obs] > 0) & reach[:, None, :, None]  # [p, N, M, A]
+        out |= can.any(axis=(0, 2))
+    return out
+
+
+def support_of(policies: Sequence["Policy"], observations: np.ndarray, n_actions: int | None = None) -> np.ndarray:
+    """``[N, A]`` bool: can some policy of ``policies`` take action a at ``observations[i]``?
+
+    Each policy is split into :meth:`Policy.support_components` (a mixture into its
+    components of positive weight); the components are grouped by class and each
+    class scores its group at once (:meth:`Policy.union_support`). ``observations``
+    are the distinct observations the data visits (``[N]`` int, or ``[N, d]`` for a
+    continuous space); ``n_actions`` sizes the result when ``policies`` is empty.
+    """
+    atoms = [c for p in policies for c in p.support_components()]
+    groups: dict[type, list[Policy]] = {}
+    for c in atoms:
+        groups.setdefault(type(c), []).append(c)
+    out = None
+    for cls, members in groups.items():
+        s = cls.union_support(members, observations)
+        out = s if out is None else (out | s)
+    if out is None:
+        if n_actions is None:
+            raise PolicyError("the support of no policy needs the number of actions")
+        out = np.zeros((len(observations), n_actions), dtype=bool)
+    return out
+
+
 class Policy(abc.ABC):
     """Abstract base of every policy class. Subclasses are immutable."""
 
@@ -213,6 +285,47 @@ class Policy(abc.ABC):
         """
         c = self.controller()
         return (c.action_probs > 0).any(axis=1)
+
+    def support_components(self) -> tuple["Policy", ...]:
+        """Policies whose supports together make up this one's: ``(self,)``; a mixture
+        gives its components of positive weight (flattened)."""
+        return (self,)
+
+    def has_full_support(self) -> bool:
+        """True when every action has positive probability at every observation in every
+        memory state (no support check is needed). Default: from :meth:`controller`."""
+        try:
+            return bool((self.controller().action_probs > 0).all())
+        except PolicyError:
+            return False
+
+    def support_at(self, observations: np.ndarray) -> np.ndarray:
+        """Boolean ``[N, A]``: can action a be taken at ``observations[i]``, in some memory
+        state reachable when the agent sees only these observations?"""
+        return support_of([self], observations)
+
+    @classmethod
+    def union_support(cls, policies: Sequence["Policy"], observations: np.ndarray) -> np.ndarray:
+        """Boolean ``[N, A]``: :meth:`support_at` of ``policies`` (all of this class) OR-ed.
+
+        The default goes through :meth:`controller`, stacking controllers of equal
+        shape (:func:`controller_union_support`); classes without a controller form
+        override it.
+        """
+        by_shape: dict[tuple[int, ...], list[Controller]] = {}
+        for p in policies:
+            c = p.controller()
+            by_shape.setdefault(c.action_probs.shape, []).append(c)
+        out = None
+        for cs in by_shape.values():
+            s = controller_union_support(
+                np.stack([c.action_probs for c in cs]),
+                np.stack([c.memory_probs for c in cs]),
+                np.stack([c.initial_memory for c in cs]),
+                observations,
+            )
+            out = s if out is None else (out | s)
+        return out
 
     # ------------------------------------------------------------- specs
     @abc.abstractmethod

@@ -207,6 +207,16 @@ class BoltzmannPolicy(Policy):
     def action_support(self) -> None:
         return None
 
+    def has_full_support(self) -> bool:
+        """Always: π(x, a) = exp(wᵀφ − log Σ exp(wᵀφ)) with finite w and φ is positive
+        (and its logarithm finite) for every action at every observation (§3.2.1)."""
+        return True
+
+    @classmethod
+    def union_support(cls, policies: Sequence["BoltzmannPolicy"], observations: np.ndarray) -> np.ndarray:
+        """Every action at every observation (see :meth:`has_full_support`), discrete or continuous."""
+        return np.ones((len(observations), policies[0].n_actions), dtype=bool)
+
     # ------------------------------------------------------------------ specs
     def to_spec(self) -> dict:
         spec = {"class": self.kind, "weights": self._weights.tolist(), "features": self._features.name}
@@ -217,12 +227,18 @@ class BoltzmannPolicy(Policy):
     @classmethod
     def from_spec(cls, spec: dict, default_features: str | FeatureMap | None = None, **context: Any) -> "BoltzmannPolicy":
         """Build from a spec; the feature map is the spec's, else ``default_features`` (the world's)."""
+        from isreplay.policies.spec import check_keys, number, numeric_array
+
         if "weights" not in spec:
             raise PolicyError("boltzmann spec needs a 'weights' vector")
+        check_keys(spec, cls.kind, ("weights", "features", "bound"))
         features = spec.get("features", default_features)
         if features is None:
             raise PolicyError("boltzmann spec names no 'features' and the world has no default feature map")
-        return cls(spec["weights"], features, spec.get("bound", DEFAULT_BOUND))
+        if "features" in spec and not isinstance(spec["features"], str):
+            raise PolicyError(f"boltzmann 'features' must be a feature map name (a string), got {type(spec['features']).__name__}")
+        bound = number("the weight bound", spec["bound"]) if "bound" in spec else DEFAULT_BOUND
+        return cls(numeric_array("weights", spec["weights"], 1, "a numeric vector"), features, bound)
 
 
 def sample_index(p: np.ndarray, rng: np.random.Generator) -> int:

@@ -197,6 +197,13 @@ class FactoredPolicy(Policy):
 
     @classmethod
     def from_spec(cls, spec: dict, **context: Any) -> "FactoredPolicy":
+        from isreplay.policies.spec import check_keys, numeric_array
+
         if "factors" not in spec:
             raise PolicyError("factored spec needs 'factors', a list of tables [observation][value]")
-        return cls(spec["factors"])
+        check_keys(spec, cls.kind, ("factors",))
+        factors = spec["factors"]
+        if isinstance(factors, list):
+            for f, t in enumerate(factors):
+                numeric_array(f"factors[{f}]", t, 2, "a numeric array [observation][value]")
+        return cls(factors)

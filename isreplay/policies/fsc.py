@@ -446,7 +446,14 @@ class FSCPolicy(Policy):
 
     @classmethod
     def from_spec(cls, spec: dict, **context: Any) -> "FSCPolicy":
+        from isreplay.policies.spec import check_keys, numeric_array
+
         missing = [k for k in ("action_probs", "memory_probs", "initial_memory") if k not in spec]
         if missing:
             raise PolicyError(f"fsc spec is missing {', '.join(repr(k) for k in missing)}")
-        return cls(spec["action_probs"], spec["memory_probs"], spec["initial_memory"])
+        check_keys(spec, cls.kind, ("action_probs", "memory_probs", "initial_memory"))
+        return cls(
+            numeric_array("action_probs", spec["action_probs"], 3, "a numeric array [observation][memory][action]"),
+            numeric_array("memory_probs", spec["memory_probs"], 3, "a numeric array [observation][memory][next memory]"),
+            numeric_array("initial_memory", spec["initial_memory"], 1, "a numeric array [memory]"),
+        )

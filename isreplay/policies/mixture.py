@@ -16,6 +16,7 @@ from isreplay.policies.base import (
     Controller,
     Policy,
     check_distribution_array,
+    support_of,
 )
 from isreplay.policies.boltzmann import sample_index
 
@@ -165,6 +166,19 @@ class MixturePolicy(Policy):
             return None
         return np.logical_or.reduce(supports)
 
+    def support_components(self) -> tuple[Policy, ...]:
+        """The components of positive weight, flattened: a component of weight 0 is never
+        chosen, so it cannot take any action."""
+        return tuple(a for c, w in zip(self._components, self._weights) if w > 0 for a in c.support_components())
+
+    def has_full_support(self) -> bool:
+        return any(c.has_full_support() for c in self.support_components())
+
+    @classmethod
+    def union_support(cls, policies: Sequence["MixturePolicy"], observations: np.ndarray) -> np.ndarray:
+        """The union over every component of positive weight (each through its own class)."""
+        return support_of(policies, observations)
+
     # ------------------------------------------------------------------ specs
     def to_spec(self) -> dict:
         return {
@@ -176,17 +190,23 @@ class MixturePolicy(Policy):
     @classmethod
     def from_spec(cls, spec: dict, **context: Any) -> "MixturePolicy":
         from isreplay.policies import policy_from_spec
+        from isreplay.policies.spec import check_keys, nesting_depth, numeric_array
 
         missing = [k for k in ("weights", "components") if k not in spec]
         if missing:
             raise PolicyError(f"mixture spec is missing {', '.join(repr(k) for k in missing)}")
+        check_keys(spec, cls.kind, ("weights", "components"))
+        depth = nesting_depth(context)
+        weights = numeric_array("weights", spec["weights"], 1, "a numeric array [component]")
         comps = spec["components"]
         if not isinstance(comps, list) or not comps:
             raise PolicyError("mixture 'components' must be a non-empty list of policy specs")
         built = []
         for i, c in enumerate(comps):
             try:
-                built.append(policy_from_spec(c, **context))
+                built.append(policy_from_spec(c, **{**context, "_depth": depth + 1}))
             except PolicyError as e:
+                if str(e).startswith("mixtures are nested"):
+                    raise
                 raise PolicyError(f"mixture component {i}: {e}") from None
-        return cls(built, spec["weights"])
+        return cls(built, weights)

@@ -146,12 +146,27 @@ class TabularPolicy(Policy):
     def action_support(self) -> np.ndarray:
         return self._probs > 0
 
+    def has_full_support(self) -> bool:
+        return bool((self._probs > 0).all())
+
+    @classmethod
+    def union_support(cls, policies: Sequence["TabularPolicy"], observations: np.ndarray) -> np.ndarray:
+        """π(x, a) > 0 for some table, at each observation given (one stacked comparison)."""
+        obs = np.asarray(observations, dtype=np.int64)
+        shapes = {p._probs.shape for p in policies}
+        if len(shapes) > 1:
+            return super().union_support(policies, observations)
+        return (np.stack([p._probs[obs] for p in policies]) > 0).any(axis=0)
+
     # ------------------------------------------------------------------ specs
     def to_spec(self) -> dict:
         return {"class": self.kind, "probs": self._probs.tolist()}
 
     @classmethod
     def from_spec(cls, spec: dict, **context: Any) -> "TabularPolicy":
+        from isreplay.policies.spec import check_keys, numeric_array
+
         if "probs" not in spec:
             raise PolicyError("tabular spec needs a 'probs' table")
-        return cls(spec["probs"])
+        check_keys(spec, cls.kind, ("probs",))
+        return cls(numeric_array("probs", spec["probs"], 2, "a numeric array [observation][action]"))
