@@ -6,19 +6,92 @@ objects) and raises :class:`isreplay.errors.IsReplayError` subclasses on bad inp
 
 from __future__ import annotations
 
+import dataclasses
+import os
+import tempfile
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
-from isreplay.errors import PolicyError, StoreError
+from isreplay.errors import IsReplayError, PolicyError, StoreError
 from isreplay.estimators import Estimate, MixtureEstimator, ReplayData
 from isreplay.policies import Policy, load_policy
-from isreplay.simulate import run_trials
+from isreplay.simulate import Interrupted, iter_trials
 from isreplay.store import SpaceInfo, Store, StoreInfo, policy_id_for
 
 #: trials written per atomic file by :func:`simulate_to_store`.
 TRIALS_PER_FILE = 1_000
+#: Seeds are stored in the trials' 64-bit signed ``seed`` column.
+SEED_MAX = 2**63 - 1
+#: The most memory states an fsc policy may have (``--memory-states``): the search's
+#: cost grows with their square, and the thesis uses 2 to 4.
+MAX_MEMORY_STATES = 256
+#: The most parameters a searched policy class may have (checked before allocating).
+MAX_TEMPLATE_PARAMS = 10_000_000
+
+
+def check_seed(seed: int | None, n_trials: int, stride: int = 1) -> None:
+    """Raise ``ValueError`` unless ``seed`` is in [0, 2⁶³) and every trial seed derived
+    from it (trial k gets ``seed · stride + k``, k < ``n_trials``) fits the 64-bit
+    ``seed`` column. Checked before anything is written."""
+    if seed is None:
+        return
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed <= SEED_MAX:
+        raise ValueError(f"Expect `seed` to be an integer from 0 to 2^63 - 1, actually: {seed!r}")
+    top = (SEED_MAX - max(n_trials - 1, 0)) // stride
+    if seed > top:
+        raise ValueError(f"Expect `seed` at most {top} (trial seeds seed·{stride} + k for {n_trials} trials must "
+                         f"fit in 64 bits), actually: {seed}")
+
+
+def check_out_path(out: str | Path, option: str = "--out") -> None:
+    """Raise :class:`IsReplayError` unless a file can be written at ``out``: not a
+    directory, in a directory that exists and can be written. Long commands check
+    this before their work, so that a bad ``--out`` fails at once, not at the end."""
+    out = Path(out)
+    if out.is_dir():
+        raise IsReplayError(f"{option} {out}: is a directory")
+    parent = out.parent
+    if not parent.is_dir():
+        raise IsReplayError(f"{option} {out}: directory {parent} does not exist")
+    try:
+        if out.exists():
+            with open(out, "r+b"):  # writable, and left as it is
+                pass
+        else:
+            fd, tmp = tempfile.mkstemp(prefix=".", suffix=".probe", dir=parent)
+            os.close(fd)
+            os.unlink(tmp)
+    except OSError as e:
+        raise IsReplayError(f"{option} {out}: cannot write ({_reason(e)})") from None
+
+
+def _reason(e: OSError) -> str:
+    if e.strerror:
+        return e.strerror
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
+
+def _check_writable(s: Store) -> None:
+    """Raise :class:`StoreError` unless files can be created in the store (not read-only)."""
+    for d in (s.trials_dir, s.policies_dir):
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=".", suffix=".probe", dir=d)
+            os.close(fd)
+            os.unlink(tmp)
+        except OSError as e:
+            raise StoreError(f"{d}: cannot write to the store ({_reason(e)})") from None
+
+
+def _save_out(policy: Policy, out: str | Path) -> None:
+    from isreplay.policies import save_policy
+
+    try:
+        save_policy(policy, out)
+    except OSError as e:
+        raise IsReplayError(f"--out {out}: cannot write ({_reason(e)})") from None
 
 
 def _policy_arg(policy: Policy | str | Path, default_features: str | None = None) -> Policy:
@@ -29,11 +102,11 @@ def _policy_arg(policy: Policy | str | Path, default_features: str | None = None
 
 def store_info_for_env(env, env_id: str | None, env_kwargs: dict | None, external_memory: int | None) -> StoreInfo:
     """The ``store.json`` description of trials gathered in ``env``."""
-    from isreplay.worlds import reward_sources
+    from isreplay.worlds import grid_info, reward_sources
 
     return StoreInfo(
         sources=tuple(reward_sources(env)),
-        observation_space=SpaceInfo.from_gym(env.observation_space),
+        observation_space=SpaceInfo.from_gym(env.observation_space, grid=grid_info(env)),
         action_space=SpaceInfo.from_gym(env.action_space),
         world_id=env_id,
         world_kwargs=dict(env_kwargs or {}),
@@ -61,26 +134,50 @@ def simulate_to_store(
     """Run ``policy`` for ``n_trials`` in a world and append the trials to ``store``.
 
     The store is created when missing; otherwise its world and spaces must match.
-    Trials are appended in atomic files of :data:`TRIALS_PER_FILE`.
+    Trials are appended in atomic files of :data:`TRIALS_PER_FILE`. Ctrl-C appends the
+    trials finished so far and raises :class:`~isreplay.simulate.Interrupted`, which
+    counts them; a full disk raises :class:`StoreError` saying what was kept.
     """
+    from isreplay.learn import stored_trial_count
     from isreplay.worlds import make_env
 
+    check_seed(seed, n_trials)
     env = make_env(env_id, env_kwargs, external_memory=external_memory)
     pol = _policy_arg(policy, getattr(env.unwrapped, "default_features", None))
     _check_fits(pol, env)
     s = Store.create(store, store_info_for_env(env, env_id, env_kwargs, external_memory))
+    _check_writable(s)
     returns = []
     pid = policy_id_for(pol.to_spec())
     done = 0
-    for start in range(0, n_trials, TRIALS_PER_FILE):
-        count = min(TRIALS_PER_FILE, n_trials - start)
-        trials = run_trials(
-            env, pol, count, seed=None if seed is None else seed + start,
-            progress=None if progress is None else (lambda k, base=done: progress(base + k)),
-        )
-        s.append(trials, pol)
+    chunk: list = []
+    running = False  # True while trials run (not while they are appended)
+
+    def append(trials: list) -> None:
+        nonlocal done
+        try:
+            s.append(trials, pol)
+        except OSError as e:
+            raise StoreError(f"{store}: cannot append trials ({_reason(e)}); {done} trial(s) from this run are "
+                             "in the store") from None
+        done += len(trials)
         returns.extend(t.returns for t in trials)
-        done += count
+
+    try:
+        for start in range(0, n_trials, TRIALS_PER_FILE):
+            count = min(TRIALS_PER_FILE, n_trials - start)
+            chunk, running = [], True
+            for t in iter_trials(
+                env, pol, count, seed=None if seed is None else seed + start,
+                progress=None if progress is None else (lambda k, base=done: progress(base + k)),
+            ):
+                chunk.append(t)
+            running = False
+            append(chunk)
+    except KeyboardInterrupt:
+        if running and chunk:  # keep the trials that finished (an append cut short is not redone)
+            append(chunk)
+        raise Interrupted(store, done, stored_trial_count(s)) from None
     mean = np.mean(returns, axis=0)
     return {
         "store": str(store),
@@ -108,6 +205,8 @@ def estimate_from_store(
     result = MixtureEstimator(normalized=normalized).estimate(pol, data)
     if fresh:
         s.save_cache(data)
+    if s.cache_notes:
+        result = dataclasses.replace(result, remarks=tuple(s.cache_notes) + result.remarks)
     return result
 
 
@@ -121,8 +220,8 @@ def store_summary(store: str | Path) -> dict:
     per_policy = np.bincount(data.policy_index, minlength=len(data.policies)) if data.n_trials else np.zeros(0, int)
 
     def stats(col: np.ndarray) -> dict:
-        if len(col) == 0:
-            return {"mean": float("nan"), "std": float("nan"), "min": float("nan"), "max": float("nan")}
+        if len(col) == 0:  # no trials: these do not exist (null in JSON, "undefined" in text)
+            return {"mean": None, "std": None, "min": None, "max": None}
         return {"mean": float(col.mean()), "std": float(col.std()), "min": float(col.min()), "max": float(col.max())}
 
     info = s.info.to_json()
@@ -200,13 +299,19 @@ def policy_template(
                 lambda rng: FactoredPolicy.random(obs.n, sizes, rng))
     if policy_class == "fsc":
         k = memory_states or 2
-        if k < 1:
-            raise PolicyError("--memory-states must be at least 1")
+        if not 1 <= k <= MAX_MEMORY_STATES:
+            raise PolicyError(f"--memory-states must be from 1 to {MAX_MEMORY_STATES}, got {k}")
+        n_params = obs.n * k * (n_act + k) + k
+        if n_params > MAX_TEMPLATE_PARAMS:
+            raise PolicyError(f"an fsc policy with {k} memory states has {n_params} parameters here, more than "
+                              f"the {MAX_TEMPLATE_PARAMS} allowed; use fewer --memory-states")
         return FSCPolicy.uniform(obs.n, n_act, k), lambda rng: FSCPolicy.random(obs.n, n_act, k, rng)
     if policy_class == "boltzmann":
-        name = features or info.default_features or (f"onehot:{obs.n}:{n_act}" if obs.discrete else None)
-        if name is None:
-            raise PolicyError("this world has no default feature map; name one with --features")
+        from isreplay.policies.features import resolve_feature_name
+
+        # the world's default; else one-hot indicators (discrete) or linear features (box observations)
+        name = features or info.default_features or ("onehot" if obs.discrete else "linear")
+        name = resolve_feature_name(name, obs.n if obs.discrete else None, None if obs.discrete else obs.dim, n_act)
         fmap = get_feature_map(name)
         BoltzmannPolicy.zeros(fmap).check_spaces(obs.n if obs.discrete else None, n_act)
         return BoltzmannPolicy.zeros(fmap), lambda rng: BoltzmannPolicy.random(fmap, rng)
@@ -237,8 +342,10 @@ def optimize_store(
     for several sources (§4.2, fig 4.3). Returns a :class:`~isreplay.search.SearchResult`
     or a :class:`~isreplay.multi.MultiResult` (both have ``.policy`` and ``.to_dict()``).
     """
-    from isreplay.policies import DEFAULT_FLOOR, save_policy
+    from isreplay.policies import DEFAULT_FLOOR
 
+    if out is not None:
+        check_out_path(out)  # before the search, not after it
     s = Store.open(store)
     data = s.load()
     if data.n_trials == 0:
@@ -251,7 +358,7 @@ def optimize_store(
     if data._log_density is not None:
         s.save_cache(data)
     if out is not None:
-        save_policy(result.policy, out)
+        _save_out(result.policy, out)
     return result
 
 
@@ -380,10 +487,12 @@ def learn_in_env(
     the greedy search's relative stopping tolerance (default
     :data:`isreplay.search.SEARCH_FTOL`).
     """
-    from isreplay.learn import STALL_WINDOW, learn, reinforce
-    from isreplay.policies import save_policy
+    from isreplay.learn import SEED_STRIDE, STALL_WINDOW, learn, reinforce
     from isreplay.worlds import make_env
 
+    check_seed(seed, n_trials, SEED_STRIDE)
+    if out is not None:
+        check_out_path(out)  # before the first trial, not after the last
     env = make_env(env_id, env_kwargs, external_memory=external_memory)
     info = store_info_for_env(env, env_id, env_kwargs, external_memory)
     template, sampler = policy_template(policy_class, info, memory_states, features)  # checked before any store is made
@@ -405,6 +514,7 @@ def learn_in_env(
     if learner == "reinforce" and search_tol is not None:
         raise PolicyError("--learner reinforce does no policy search; it takes no --search-tol")
     s = Store.create(store, info)  # every option is checked: only now is a store made
+    _check_writable(s)
     source = chooser.source
     if learner == "reinforce":
         result = reinforce(env, s, init_policy or template, n_trials, source=source, seed=seed, progress=progress,
@@ -417,7 +527,7 @@ def learn_in_env(
                        stall_window=STALL_WINDOW if stall_window is None else stall_window,
                        search_tol=chooser.search_tol)
     if out is not None and result.best is not None:
-        save_policy(result.best, out)
+        _save_out(result.best, out)
     return result, s.info.sources
 
 
@@ -429,6 +539,7 @@ def evaluate_in_env(
     from isreplay.evaluate import evaluate_policy
     from isreplay.worlds import make_env
 
+    check_seed(seed, 1)
     env = make_env(env_id, env_kwargs, external_memory=external_memory)
     pol = _policy_arg(policy, getattr(env.unwrapped, "default_features", None))
     _check_fits(pol, env)
@@ -453,6 +564,8 @@ def surface_from_store(
     """
     from isreplay.surface import behaviour_points, estimate_surface, parse_vary
 
+    if out is not None:
+        check_out_path(out)
     s = Store.open(store)
     pol = _policy_arg(target, s.info.default_features)
     obs = s.info.observation_space
@@ -512,6 +625,9 @@ def frontier_from_store(
     from isreplay.policies import DEFAULT_FLOOR
     from isreplay.worlds import finite_model, make_env
 
+    check_seed(seed, 1)
+    if out is not None:
+        check_out_path(out)
     s = Store.open(store)
     data = s.load()
     if data.n_trials == 0:

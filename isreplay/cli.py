@@ -1,13 +1,16 @@
 """The ``isreplay`` command line: a thin adapter over the library.
 
 Each command parses its options, calls one library function and prints the result
-(``--json`` for machines). Library errors become one line on stderr and exit status
-1; usage errors exit with 2; nothing prints a traceback.
+(``--json`` for machines: strict JSON, where a number that does not exist is
+``null``). Library errors and OSErrors (a read-only or full disk) become one line on
+stderr and exit status 1; usage errors exit with 2; Ctrl-C prints one line saying what
+was kept and exits with 130; nothing prints a traceback.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import sys
 from contextlib import contextmanager
 from enum import Enum
@@ -36,6 +39,12 @@ ExternalMemoryOpt = Annotated[
     Optional[int],
     typer.Option("--external-memory", min=1, help="Wrap the world with K external memory states (thesis §3.1.4)."),
 ]
+#: Seeds are stored as 64-bit signed integers (the trials' ``seed`` column).
+SEED_MAX = 2**63 - 1
+
+
+def _seed_option(help: str):
+    return typer.Option("--seed", min=0, max=SEED_MAX, help=help + " (0 to 2^63 - 1).")
 
 
 class EstimatorName(str, Enum):
@@ -45,14 +54,33 @@ class EstimatorName(str, Enum):
 
 # --------------------------------------------------------------------------- helpers
 def _print_json(obj: Any) -> None:
-    typer.echo(json.dumps(obj, indent=2, default=_json_default, allow_nan=True))
+    """Strict JSON on stdout: a value that is not a finite number (an undefined
+    estimate, the mean of no returns) is ``null``; ``allow_nan=False`` makes any NaN or
+    Infinity that slipped past :func:`_finite_or_null` an error, never output."""
+    typer.echo(json.dumps(_finite_or_null(obj), indent=2, default=_json_default, allow_nan=False))
+
+
+def _finite_or_null(o: Any) -> Any:
+    """``o`` with every non-finite float (NaN, ±inf), NumPy scalar or array included,
+    replaced by ``None``."""
+    if isinstance(o, np.ndarray):
+        o = o.tolist()
+    elif isinstance(o, np.generic):
+        o = o.item()
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite_or_null(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite_or_null(v) for v in o]
+    return o
 
 
 def _json_default(o: Any) -> Any:
     if isinstance(o, np.generic):
-        return o.item()
+        return _finite_or_null(o.item())
     if isinstance(o, np.ndarray):
-        return o.tolist()
+        return _finite_or_null(o.tolist())
     raise TypeError(f"cannot serialise {type(o).__name__}")
 
 
@@ -68,29 +96,94 @@ def _parse_env_kwargs(text: str | None) -> dict:
     return value
 
 
+class _Progress:
+    """``progress(k)`` for k trials done: moves the bar and remembers k (``done``)."""
+
+    def __init__(self, bar):
+        self.bar, self.done = bar, 0
+
+    def __call__(self, k: int) -> None:
+        self.done = k
+        self.bar.update(k - self.bar.pos)
+
+
 @contextmanager
 def _trial_progress(n: int, quiet: bool):
-    """A progress bar on stderr (only on a terminal); yields ``progress(k)`` for k trials done."""
+    """A progress bar on stderr (only on a terminal); yields a :class:`_Progress`."""
     with typer.progressbar(length=n, label="trials", file=sys.stderr, hidden=quiet or not sys.stderr.isatty()) as bar:
-        yield lambda k: bar.update(k - bar.pos)
+        yield _Progress(bar)
 
 
-def _fmt(x: float) -> str:
-    return f"{x:.6g}" if np.isfinite(x) else str(x)
+def _fmt(x: float | None, spec: str = ".6g") -> str:
+    """A number for the text output; an undefined one (None or NaN) is "undefined"."""
+    if x is None or np.isnan(x):
+        return format("undefined", _width(spec))
+    return format(x, spec) if np.isfinite(x) else format(str(float(x)), _width(spec))
+
+
+def _width(spec: str) -> str:
+    """The alignment and width part of a format spec (``'>14.4g'`` gives ``'>14'``)."""
+    return spec.split(".")[0].rstrip("g")
+
+
+def _check_seed(seed: int | None, n_trials: int, stride: int, command: str) -> None:
+    """Usage error unless every trial seed the command derives from ``--seed`` fits the
+    store's 64-bit ``seed`` column (trial k gets seed·stride + k)."""
+    if seed is None:
+        return
+    top = (SEED_MAX - (n_trials - 1)) // stride
+    if seed > top:
+        how = "S + k" if stride == 1 else f"S·{stride} + k"
+        raise typer.BadParameter(
+            f"{command} gives trial k the seed {how}, which must fit in 64 bits: with --trials {n_trials} "
+            f"the seed can be at most {top}, got {seed}",
+            param_hint="--seed",
+        )
+
+
+def _interrupted(message: str) -> None:
+    """One line on stderr for Ctrl-C, then exit status 130."""
+    typer.echo(f"isreplay: interrupted: {message}", err=True)
+    raise typer.Exit(code=130)
+
+
+@contextmanager
+def _counting_interrupts(store: Path, suffix: str = ""):
+    """Ctrl-C while a command appends to ``store``: one line with the trials this run
+    kept and the store's total. :class:`~isreplay.simulate.Interrupted` carries the
+    counts; a Ctrl-C outside the trial loop (opening the store, writing ``--out``) is
+    counted against the store as it was when the command started."""
+    from isreplay.learn import stored_trial_count
+    from isreplay.simulate import Interrupted
+
+    first = stored_trial_count(store)
+    try:
+        yield
+    except Interrupted as e:
+        _interrupted(e.kept_message() + suffix)
+    except KeyboardInterrupt:
+        total = stored_trial_count(store)
+        kept = None if first is None or total is None else total - first
+        _interrupted(Interrupted(store, kept or 0, total).kept_message() + suffix)
 
 
 # --------------------------------------------------------------------------- commands
 @app.command()
-def envs(as_json: JsonFlag = False) -> None:
-    """List the built-in worlds (Gymnasium ids)."""
-    from isreplay.worlds import WORLDS
+def envs(
+    all_: Annotated[bool, typer.Option("--all", help="Every world registered with Gymnasium by the installed packages "
+                                                      "(MO-Gymnasium's included), as you would type its id.")] = False,
+    as_json: JsonFlag = False,
+) -> None:
+    """List the worlds: isreplay's own, or with --all every registered Gymnasium id."""
+    from isreplay.worlds import registered_worlds
 
+    rows = registered_worlds(all=all_)
     if as_json:
-        _print_json({"worlds": [{"id": k, "description": v} for k, v in WORLDS.items()]})
+        _print_json({"worlds": rows})
         return
-    width = max(map(len, WORLDS))
-    for k, v in WORLDS.items():
-        typer.echo(f"{k:<{width}}  {v}")
+    width = max(len(r["id"]) for r in rows)
+    for r in rows:
+        typer.echo(f"{r['id']:<{width}}  {r['description']}")
 
 
 @app.command()
@@ -99,7 +192,7 @@ def simulate(
     policy: Annotated[Path, typer.Option("--policy", help="Behaviour policy spec (JSON file).")],
     trials: Annotated[int, typer.Option("--trials", min=1, help="Number of trials to run.")],
     store: Annotated[Path, typer.Option("--store", help="Store directory (created if needed).")],
-    seed: Annotated[Optional[int], typer.Option("--seed", help="Seed for the world and the policy.")] = None,
+    seed: Annotated[Optional[int], _seed_option("Seed for the world and the policy; trial k uses S + k")] = None,
     env_kwargs: EnvKwargs = None,
     external_memory: ExternalMemoryOpt = None,
     as_json: JsonFlag = False,
@@ -108,9 +201,11 @@ def simulate(
     from isreplay.api import simulate_to_store
 
     kwargs = _parse_env_kwargs(env_kwargs)
-    with _trial_progress(trials, quiet=as_json) as progress:
+    _check_seed(seed, trials, 1, "simulate")
+    with _counting_interrupts(store), _trial_progress(trials, quiet=as_json) as progress:
         result = simulate_to_store(
-            env, policy, trials, store, seed=seed, env_kwargs=kwargs, external_memory=external_memory, progress=progress,
+            env, policy, trials, store, seed=seed, env_kwargs=kwargs, external_memory=external_memory,
+            progress=progress,
         )
     if as_json:
         _print_json(result)
@@ -152,14 +247,17 @@ def validate(
 
     s = Store.open(store)
     problems = s.validate()
+    try:
+        counts = {"n_trial_files": len(s.trial_files()), "n_policy_files": len(s.policy_files())}
+    except IsReplayError:  # a listing that validate already reported (e.g. a symbolic link)
+        counts = {"n_trial_files": None, "n_policy_files": None}
     if as_json:
-        _print_json({"store": str(store), "valid": not problems, "problems": problems,
-                     "n_trial_files": len(s.trial_files()), "n_policy_files": len(s.policy_files())})
+        _print_json({"store": str(store), "valid": not problems, "problems": problems, **counts})
     elif problems:
         for p in problems:
             typer.echo(p, err=True)
     else:
-        typer.echo(f"{store}: valid ({len(s.trial_files())} trial files, {len(s.policy_files())} policy files)")
+        typer.echo(f"{store}: valid ({counts['n_trial_files']} trial files, {counts['n_policy_files']} policy files)")
     if problems:
         raise typer.Exit(code=1)
 
@@ -171,23 +269,46 @@ def estimate(
     estimator: Annotated[
         EstimatorName, typer.Option("--estimator", help="normalized (thesis eq. 2.2) or unnormalized (eq. 2.1).")
     ] = EstimatorName.normalized,
+    allow_support_violations: Annotated[bool, typer.Option(
+        "--allow-support-violations",
+        help="Print the estimate and exit 0 even when the target can take actions no behaviour policy could take "
+             "(the estimate is then biased, and the notes say so). Without it such an estimate is refused: "
+             "exit 1.")] = False,
     as_json: JsonFlag = False,
 ) -> None:
-    """Estimate a target policy's return on every reward source from a store."""
+    """Estimate a target policy's return on every reward source from a store.
+
+    Refused (exit 1) when the number does not exist (every importance weight is zero) or
+    when the data cannot support it (a support violation, unless --allow-support-violations).
+    """
     from isreplay.api import estimate_from_store
 
     est = estimate_from_store(store, target, normalized=estimator is EstimatorName.normalized)
     d = est.to_dict()
+    refuse = bool(est.support_violations) and not allow_support_violations and not est.degenerate
     if as_json:
         _print_json(d)
-        return
-    typer.echo(f"{d['estimator']} importance-sampling estimate from {d['n_trials']} trials")
-    for name, s in d["sources"].items():
-        typer.echo(
-            f"  {name}: {_fmt(s['value'])} ± {_fmt(s['stderr'])}   ESS {_fmt(s['ess'])}   Σw̃² {_fmt(s['sum_sq_weights'])}"
-        )
-    for note in d["notes"]:
-        typer.echo(f"note: {note}", err=True)
+    elif refuse:
+        for note in d["notes"]:
+            typer.echo(f"note: {note}", err=True)
+    else:
+        typer.echo(f"{d['estimator']} importance-sampling estimate from {d['n_trials']} trials")
+        for name, s in d["sources"].items():
+            typer.echo(
+                f"  {name}: {_fmt(s['value'])} ± {_fmt(s['stderr'])}   ESS {_fmt(s['ess'])}   Σw̃² {_fmt(s['sum_sq_weights'])}"
+            )
+        for note in d["notes"]:
+            typer.echo(f"note: {note}", err=True)
+    if est.degenerate:  # the number asked for does not exist: say so, and fail
+        typer.echo("isreplay: error: the estimate is undefined: every importance weight is zero "
+                   "(the target cannot have produced any logged trial)", err=True)
+        raise typer.Exit(code=1)
+    if refuse:  # the data cannot support the number: refuse it
+        shown = "; ".join(est.support_violations[:3]) + ("; ..." if len(est.support_violations) > 3 else "")
+        typer.echo(f"isreplay: error: support violation: the target can take actions no behaviour policy with "
+                   f"trials could take ({shown}), so any estimate from this store is biased; "
+                   "pass --allow-support-violations to see it anyway", err=True)
+        raise typer.Exit(code=1)
 
 
 @app.command()
@@ -206,7 +327,7 @@ def exact(
         _print_json(result)
         return
     for name, s in result["sources"].items():
-        typer.echo(f"{name}: {s['value']:.6f}")
+        typer.echo(f"{name}: {_fmt(s['value'], '.6f')}")
 
 
 class PolicyClassName(str, Enum):
@@ -227,7 +348,7 @@ class Learner(str, Enum):
 
 
 PolicyClassOpt = Annotated[PolicyClassName, typer.Option("--policy-class", help="Policy class to search (factored: one table for the move and one for the write of --external-memory).")]
-MemoryOpt = Annotated[Optional[int], typer.Option("--memory-states", min=1, help="Memory states of an fsc policy (default 2).")]
+MemoryOpt = Annotated[Optional[int], typer.Option("--memory-states", min=1, max=256, help="Memory states of an fsc policy (default 2; at most 256).")]
 FeaturesOpt = Annotated[Optional[str], typer.Option("--features", help="Boltzmann feature map (default: the world's).")]
 MaximizeOpt = Annotated[Optional[str], typer.Option("--maximize", help="Reward source to maximise (needed when there are several).")]
 ThetaOpt = Annotated[Optional[float], typer.Option("--theta", min=0.0, help="Controlled search: only policies with Σw̃² ≤ θ (thesis §3.3).")]
@@ -339,7 +460,7 @@ def learn(
     maximize: MaximizeOpt = None,
     theta: ThetaOpt = None,
     estimator: EstimatorOpt = EstimatorName.normalized,
-    seed: Annotated[Optional[int], typer.Option("--seed", help="Seed; trial k uses a seed derived from (S, k), so reruns continue reproducibly.")] = None,
+    seed: Annotated[Optional[int], _seed_option("Seed; trial k uses the seed S·1000003 + k, so reruns continue reproducibly")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="Write the final chosen policy here (JSON).")] = None,
     explore: Annotated[Explore, typer.Option("--explore", help="greedy: maximise the estimate; random: sample policies (thesis fig 2.4).")] = Explore.greedy,
     init: Annotated[Optional[Path], typer.Option("--init", help="First policy (default: uniform; random for fsc and factored).")] = None,
@@ -364,8 +485,10 @@ def learn(
 ) -> None:
     """The live loop: optimise on the store, run one trial, append it, repeat."""
     from isreplay.api import learn_in_env
+    from isreplay.learn import SEED_STRIDE
 
     m, w, b = _method_args(method, joint, weights, alpha, beta)
+    _check_seed(seed, trials, SEED_STRIDE, "learn")
 
     def progress(it) -> None:
         if not as_json:
@@ -373,7 +496,7 @@ def learn(
             note = "  (neighbour of the greedy policy)" if it.explored else ""
             typer.echo(f"trial {it.trial_number:5d}/{trials}  return {', '.join(_fmt(v) for v in it.returns)}{est}{note}", err=True)
 
-    try:
+    with _counting_interrupts(store, "; run the same command to continue"):
         result, sources = learn_in_env(
             env, store, policy_class.value, trials, memory_states=memory_states, features=features, maximize=maximize,
             theta=theta, normalized=estimator is EstimatorName.normalized, seed=seed, explore=explore.value,
@@ -383,9 +506,6 @@ def learn(
             reinforce_options={"step_size": step_size, "step_decay": step_decay, "baseline": None if no_baseline else baseline},
             stall_window=stall_window, search_tol=search_tol,
         )
-    except KeyboardInterrupt:
-        typer.echo(f"isreplay: interrupted; every finished trial is in {store}; run the same command to continue", err=True)
-        raise typer.Exit(code=130)
     d = result.to_dict(sources)
     if as_json:
         _print_json(d)
@@ -402,7 +522,7 @@ def evaluate(
     env: Annotated[str, typer.Argument(help="A registered Gymnasium id or module:callable.")],
     policy: Annotated[Path, typer.Option("--policy", help="Policy spec (JSON file).")],
     trials: Annotated[int, typer.Option("--trials", min=2, help="Number of separate trials (the thesis used 10,000).")] = 10_000,
-    seed: Annotated[Optional[int], typer.Option("--seed", help="Seed for the world and the policy.")] = None,
+    seed: Annotated[Optional[int], _seed_option("Seed for the world and the policy")] = None,
     env_kwargs: EnvKwargs = None,
     external_memory: ExternalMemoryOpt = None,
     as_json: JsonFlag = False,
@@ -410,9 +530,15 @@ def evaluate(
     """Monte Carlo evaluation of a policy: mean return per source with its standard error."""
     from isreplay.api import evaluate_in_env
 
-    with _trial_progress(trials, quiet=as_json) as progress:
-        result = evaluate_in_env(env, policy, trials, seed=seed, env_kwargs=_parse_env_kwargs(env_kwargs),
-                                 external_memory=external_memory, progress=progress)
+    kwargs = _parse_env_kwargs(env_kwargs)
+    progress = None
+    try:
+        with _trial_progress(trials, quiet=as_json) as progress:
+            result = evaluate_in_env(env, policy, trials, seed=seed, env_kwargs=kwargs,
+                                     external_memory=external_memory, progress=progress)
+    except KeyboardInterrupt:
+        ran = 0 if progress is None else progress.done
+        _interrupted(f"nothing was written (evaluate keeps no trials); {ran} of {trials} trials had run")
     if as_json:
         _print_json(result)
         return
@@ -470,7 +596,7 @@ def frontier(
     features: FeaturesOpt = None,
     judge: Annotated[Judge, typer.Option("--judge", help="exact (finite worlds) or evaluate (Monte Carlo).")] = Judge.exact,
     trials: Annotated[int, typer.Option("--trials", min=2, help="Monte Carlo trials per point with --judge evaluate.")] = 10_000,
-    seed: Annotated[Optional[int], typer.Option("--seed", help="Seed of the Monte Carlo judge.")] = 0,
+    seed: Annotated[Optional[int], _seed_option("Seed of the Monte Carlo judge")] = 0,
     reference: Annotated[Optional[str], typer.Option("--reference", help="Hypervolume reference point r1,r2,... (default: 10% of each source's range below its worst judged value).")] = None,
     theta: ThetaOpt = None,
     floor: FloorOpt = None,
@@ -492,9 +618,9 @@ def frontier(
     srcs = d["sources"]
     typer.echo(f"{'setting':<28} " + " ".join(f"{'est ' + s:>14} {'judged ' + s:>16}" for s in srcs) + "  dominated")
     for p in d["points"]:
-        typer.echo(f"{p['label']:<28} " + " ".join(f"{p['estimate'][s]:>14.4g} {p['judged'][s]:>16.4g}" for s in srcs)
+        typer.echo(f"{p['label']:<28} " + " ".join(f"{_fmt(p['estimate'][s], '>14.4g')} {_fmt(p['judged'][s], '>16.4g')}" for s in srcs)
                    + ("  yes" if p["dominated"] else ""))
-    typer.echo(f"hypervolume {d['hypervolume']:.6g} above reference point {d['reference_point']}")
+    typer.echo(f"hypervolume {_fmt(d['hypervolume'])} above reference point {d['reference_point']}")
     typer.echo(f"wrote {out}")
 
 
@@ -516,6 +642,12 @@ def main(argv: list[str] | None = None) -> None:
     except IsReplayError as e:
         typer.echo(f"isreplay: error: {_one_line(str(e))}", err=True)
         sys.exit(1)
+    except OSError as e:  # a read-only or full disk, a path that is a directory, ...
+        typer.echo(f"isreplay: error: {os_error_message(e)}", err=True)
+        sys.exit(1)
+    except MemoryError:
+        typer.echo("isreplay: error: out of memory", err=True)
+        sys.exit(1)
     except typer.TyperException as e:  # usage errors (exit 2) and other command-line errors
         ctx = getattr(e, "ctx", None)
         hint = f" (see 'isreplay {ctx.info_name} --help')" if ctx is not None and ctx.parent is not None else ""
@@ -526,6 +658,14 @@ def main(argv: list[str] | None = None) -> None:
 
 def _one_line(msg: str) -> str:
     return " ".join(msg.split())
+
+
+def os_error_message(e: OSError) -> str:
+    """``path: reason`` for an OSError, on one line."""
+    if e.strerror:
+        where = " -> ".join(str(f) for f in (e.filename, e.filename2) if f is not None)
+        return _one_line(f"{where}: {e.strerror}" if where else e.strerror)
+    return _one_line(str(e)) or type(e).__name__
 
 
 if __name__ == "__main__":  # pragma: no cover

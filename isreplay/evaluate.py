@@ -46,7 +46,8 @@ def draw_rows(cum: np.ndarray, u: np.ndarray) -> np.ndarray:
 
 
 def simulate_controller(
-    model: FiniteModel, controller: Controller, n_trials: int, rng: np.random.Generator
+    model: FiniteModel, controller: Controller, n_trials: int, rng: np.random.Generator,
+    progress: Callable[[int], None] | None = None,
 ) -> np.ndarray:
     """``[n_trials, K]`` returns of a finite-state controller in a finite world.
 
@@ -54,6 +55,7 @@ def simulate_controller(
     x_t ~ O[s_t], a_t ~ π_a(x_t, m_t, ·), m_{t+1} ~ π_m(x_t, m_t, ·),
     s_{t+1} ~ P[s_t, a_t, ·], r_t = R[s_t, a_t, s_{t+1}]; s_0 ~ p₀, m_0 ~ μ₀.
     A reactive policy is the controller with one memory state (its draws are skipped).
+    Trials run in blocks; ``progress`` is called with the number done after each.
     """
     pa = check_distribution_array("action_probs", controller.action_probs, "[observation][memory][action]", ndim=3)
     pm = check_distribution_array("memory_probs", controller.memory_probs, "[observation][memory][next memory]", ndim=3)
@@ -92,6 +94,8 @@ def simulate_controller(
             ret += model.rewards[s, a, s_next]
             s, m = s_next, m_next
         out[start : start + n] = ret
+        if progress is not None:
+            progress(start + n)
     return out
 
 
@@ -186,9 +190,7 @@ def policy_returns(
         model = _model_or_none(env)
         controller = _controller_or_none(policy) if model is not None else None
         if controller is not None and not _shortened(env, model.horizon):
-            returns = simulate_controller(model, controller, n_trials, rng)
-            if progress is not None:
-                progress(n_trials)
+            returns = simulate_controller(model, controller, n_trials, rng, progress)
             return returns, "vectorized-finite"
         batch = getattr(env.unwrapped, "batch_returns", None)
         choose = _bulk_chooser(policy, n_trials, rng) if callable(batch) else None

@@ -4,6 +4,12 @@ Each iteration optimises the estimate over everything in the store, runs one tri
 with the chosen policy, and appends trial and policy to the same store (atomically),
 so an interrupted run loses nothing and a rerun continues where it stopped.
 
+One learning run at a time per store: :func:`learn` and :func:`reinforce` hold an
+advisory lock (``fcntl.flock`` on ``STORE/.lock``) from reading the store to the last
+append, and a second run on the same store is refused at once (:func:`learner_lock`),
+so two runs cannot both fill the store to ``n_trials`` and overshoot it together.
+Ctrl-C raises :class:`isreplay.simulate.Interrupted`, which counts the trials kept.
+
 Caches are updated incrementally: adding a trial to an n-trial store costs O(n)
 likelihood evaluations, one new row (the new trial under every behaviour policy) and
 one new column (every trial under the new policy) of the behaviour-likelihood
@@ -16,19 +22,28 @@ whenever the store doubles, which keeps their cost O(n) per iteration amortised.
 from __future__ import annotations
 
 import itertools
+import os
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Callable, Literal
+from pathlib import Path
+from typing import Callable, Iterator, Literal
 
 import numpy as np
+import pyarrow.parquet as pq
 
 from isreplay.data import Trial, TrialBatch
-from isreplay.errors import IsReplayError
+from isreplay.errors import IsReplayError, StoreError
 from isreplay.estimators import ReplayData, behaviour_log_likelihoods, logsumexp_rows
 from isreplay.policies import DEFAULT_FLOOR, Policy
 from isreplay.search import SEARCH_FTOL, ConvergenceWarning, optimize_policy, sampled_value
-from isreplay.simulate import run_trial
+from isreplay.simulate import Interrupted, run_trial
 from isreplay.store import Store, policy_id_for
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - not POSIX: no advisory locks
+    fcntl = None
 
 CANDIDATES = 16
 #: Greedy trials in a row that returned exactly the estimate before a neighbour is tried.
@@ -245,8 +260,92 @@ class LearnResult:
         }
 
 
+#: Trial k of a seeded learning run uses the seed S · SEED_STRIDE + k.
+SEED_STRIDE = 1_000_003
+#: The advisory lock file of a learning run, in the store directory.
+LOCK_NAME = ".lock"
+
+
 def _trial_seed(seed: int | None, k: int) -> int | None:
-    return None if seed is None else seed * 1_000_003 + k
+    return None if seed is None else seed * SEED_STRIDE + k
+
+
+def _reason(e: OSError) -> str:
+    if e.strerror:
+        return e.strerror
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
+
+@contextmanager
+def learner_lock(store: Store) -> Iterator[None]:
+    """Hold the store's learning lock: an exclusive ``fcntl.flock`` on ``STORE/.lock``
+    (created if missing), released when the run ends or its process dies.
+
+    Raises :class:`StoreError` at once, before anything is written, when another run
+    holds it, or when the store cannot be written (read-only).
+    """
+    if fcntl is None:  # pragma: no cover
+        yield
+        return
+    path = store.path / LOCK_NAME
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError as e:
+        raise StoreError(f"{store.path}: cannot write to the store ({_reason(e)}), so cannot learn in it") from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise StoreError(
+                f"{store.path}: another learn run is using this store (it holds {path}); "
+                "wait for it to end, then run this command again to continue"
+            ) from None
+        except OSError as e:
+            raise StoreError(f"{path}: cannot lock the store ({_reason(e)})") from None
+        yield
+    finally:
+        os.close(fd)
+
+
+def stored_trial_count(store: Store | str | os.PathLike) -> int | None:
+    """The trials in ``store`` (a :class:`Store` or a path; 0 where no store is yet) now,
+    from the Parquet footers of its trial files (no data read); ``None`` when a file
+    cannot be read."""
+    try:
+        if isinstance(store, Store):
+            files = store.trial_files()
+        else:
+            d = Path(store) / "trials"
+            files = [p for p in d.glob("*.parquet") if not p.name.startswith(".")] if d.is_dir() else []
+        return sum(pq.read_metadata(p).num_rows for p in files)
+    except Exception:
+        return None
+
+
+def _append(store: Store, trial: Trial, policy: Policy, first: int, run: int) -> str:
+    """Append one trial; an OSError (a full disk) becomes a one-line StoreError that
+    says what this run kept (``run`` trials appended, the store had ``first``)."""
+    try:
+        (tid,) = store.append([trial], policy)
+    except OSError as e:
+        raise StoreError(
+            f"{store.path}: cannot append a trial ({_reason(e)}); {run} trial(s) from this run are in the "
+            f"store ({first + run} in all)"
+        ) from None
+    return tid
+
+
+@contextmanager
+def _counting_interrupts(store: Store, first: int, kept: Callable[[], int]) -> Iterator[None]:
+    """Turn Ctrl-C into :class:`Interrupted` with the trials kept (counted on disk)."""
+    try:
+        yield
+    except Interrupted:
+        raise
+    except KeyboardInterrupt:
+        total = stored_trial_count(store)
+        raise Interrupted(store.path, kept() if total is None else total - first, total) from None
 
 
 def learn(
@@ -299,75 +398,78 @@ def learn(
       search_tol: the single-source search's relative stopping tolerance
         (:data:`isreplay.search.SEARCH_FTOL`; ``ftol`` of :func:`optimize_policy`).
     """
-    data = store.load()
-    inc = IncrementalReplay(data)
-    sampled = SampledEstimates(source, normalized)
-    result = LearnResult(n_trials=data.n_trials)
-    history: list[float] = []
-    chosen: list[np.ndarray] = []
-    for k in range(data.n_trials, n_trials):
-        rng = np.random.default_rng(_trial_seed(seed, k) if seed is not None else None)
-        est = ssq = conv = None
-        greedy, explored = None, False
-        if inc.data.n_trials == 0:
-            policy = init or template
-        elif explore == "random":
-            if random_policy is None:
-                raise IsReplayError("random exploration needs a random_policy sampler")
-            policy = random_policy(rng)
-        elif random_policy is not None and _flat(inc.data, flat_sources if flat_sources is not None else [source]):
-            # every stored return of the maximised source(s) is the same: the estimate is
-            # flat and gives no direction, so greedy search would repeat itself; explore
-            policy = random_policy(rng)
-        elif choose is not None:
-            policy, est, ssq, conv = choose(inc.data)
-            result.best, result.best_estimate = policy, est
-        else:
+    with learner_lock(store):
+        data = store.load()
+        inc = IncrementalReplay(data)
+        sampled = SampledEstimates(source, normalized)
+        result = LearnResult(n_trials=data.n_trials)
+        first = data.n_trials
+        history: list[float] = []
+        chosen: list[np.ndarray] = []
+        with _counting_interrupts(store, first, lambda: len(result.iterations)):
+            for k in range(data.n_trials, n_trials):
+                rng = np.random.default_rng(_trial_seed(seed, k) if seed is not None else None)
+                est = ssq = conv = None
+                greedy, explored = None, False
+                if inc.data.n_trials == 0:
+                    policy = init or template
+                elif explore == "random":
+                    if random_policy is None:
+                        raise IsReplayError("random exploration needs a random_policy sampler")
+                    policy = random_policy(rng)
+                elif random_policy is not None and _flat(inc.data, flat_sources if flat_sources is not None else [source]):
+                    # every stored return of the maximised source(s) is the same: the estimate is
+                    # flat and gives no direction, so greedy search would repeat itself; explore
+                    policy = random_policy(rng)
+                elif choose is not None:
+                    policy, est, ssq, conv = choose(inc.data)
+                    result.best, result.best_estimate = policy, est
+                else:
+                    d = inc.data
+                    cands = [j for j, p in enumerate(d.policies) if p is not None and type(p) is type(template)
+                             and p.n_params == template.n_params]
+                    values = sampled.refresh(d, cands)
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore", ConvergenceWarning)
+                        res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max,
+                                              sampled_values=values, floor=floor, ftol=search_tol)
+                    policy, conv = res.policy, res.converged
+                    s = res.estimate.sources[d.batch.sources[source]]
+                    est, ssq = s.value, s.sum_sq_weights
+                    result.best, result.best_estimate = policy, est
+                    if stall_window and _stalled(inc.data, source, est, stall_window):
+                        options = untried_neighbours(inc.data, policy, floor)
+                        if options:
+                            greedy, policy, explored = policy, options[int(rng.integers(len(options)))], True
+                trial = run_trial(env, policy, rng, seed=_trial_seed(seed, k))
+                tid = _append(store, trial, policy, first, len(result.iterations))
+                pid = policy_id_for(policy.to_spec())
+                inc.add(trial, policy, pid, tid)
+                it = Iteration(k + 1, policy, pid, trial.returns, est, ssq, conv, explored)
+                result.iterations.append(it)
+                result.n_trials = k + 1
+                if progress is not None:
+                    progress(it)
+                if est is not None:
+                    history.append(est)
+                    chosen.append((policy if greedy is None else greedy).params)
+                    if until_stable and is_stable(chosen, history, until_stable):
+                        result.stopped_stable = True
+                        break
+        if result.best is None and inc.data.n_trials:
+            # nothing optimised in this call (e.g. the store was already full): report the
+            # greedy optimum on the data as it stands
             d = inc.data
-            cands = [j for j, p in enumerate(d.policies) if p is not None and type(p) is type(template)
-                     and p.n_params == template.n_params]
-            values = sampled.refresh(d, cands)
+            if choose is not None:
+                result.best, result.best_estimate, _, _ = choose(d)
+                return result
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ConvergenceWarning)
-                res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max,
-                                      sampled_values=values, floor=floor, ftol=search_tol)
-            policy, conv = res.policy, res.converged
-            s = res.estimate.sources[d.batch.sources[source]]
-            est, ssq = s.value, s.sum_sq_weights
-            result.best, result.best_estimate = policy, est
-            if stall_window and _stalled(inc.data, source, est, stall_window):
-                options = untried_neighbours(inc.data, policy, floor)
-                if options:
-                    greedy, policy, explored = policy, options[int(rng.integers(len(options)))], True
-        trial = run_trial(env, policy, rng, seed=_trial_seed(seed, k))
-        (tid,) = store.append([trial], policy)
-        pid = policy_id_for(policy.to_spec())
-        inc.add(trial, policy, pid, tid)
-        it = Iteration(k + 1, policy, pid, trial.returns, est, ssq, conv, explored)
-        result.iterations.append(it)
-        result.n_trials = k + 1
-        if progress is not None:
-            progress(it)
-        if est is not None:
-            history.append(est)
-            chosen.append((policy if greedy is None else greedy).params)
-            if until_stable and is_stable(chosen, history, until_stable):
-                result.stopped_stable = True
-                break
-    if result.best is None and inc.data.n_trials:
-        # nothing optimised in this call (e.g. the store was already full): report the
-        # greedy optimum on the data as it stands
-        d = inc.data
-        if choose is not None:
-            result.best, result.best_estimate, _, _ = choose(d)
-            return result
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", ConvergenceWarning)
-            res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max, floor=floor,
-                                  ftol=search_tol)
-        result.best = res.policy
-        result.best_estimate = res.estimate.sources[d.batch.sources[source]].value
-    return result
+                res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max, floor=floor,
+                                      ftol=search_tol)
+            result.best = res.policy
+            result.best_estimate = res.estimate.sources[d.batch.sources[source]].value
+        return result
 
 
 def is_stable(
@@ -407,42 +509,45 @@ def reinforce(
     box). Rerunning on the same store replays the stored returns to rebuild θ and b,
     so it continues where it stopped.
     """
-    data = store.load()
-    policy = init
-    b = 0.0
-    constraints = init.constraints(floor)
-    theta = constraints.project(init.params)
-    policy = init.with_params(theta)
-    result = LearnResult(n_trials=data.n_trials)
+    with learner_lock(store):
+        data = store.load()
+        policy = init
+        b = 0.0
+        constraints = init.constraints(floor)
+        theta = constraints.project(init.params)
+        policy = init.with_params(theta)
+        result = LearnResult(n_trials=data.n_trials)
+        first = data.n_trials
 
-    def update(t: int, trial_batch: TrialBatch, ret: float) -> None:
-        nonlocal theta, policy, b
-        _, grad = policy.log_likelihood_grad(trial_batch)
-        alpha = step_size / (1.0 + step_decay * t)
-        adv = ret - (b if baseline is not None else 0.0)
-        theta = constraints.project(theta + alpha * adv * grad[0])
-        policy = policy.with_params(theta)
-        if baseline is not None:
-            b = ret if t == 0 else baseline * b + (1 - baseline) * ret
+        def update(t: int, trial_batch: TrialBatch, ret: float) -> None:
+            nonlocal theta, policy, b
+            _, grad = policy.log_likelihood_grad(trial_batch)
+            alpha = step_size / (1.0 + step_decay * t)
+            adv = ret - (b if baseline is not None else 0.0)
+            theta = constraints.project(theta + alpha * adv * grad[0])
+            policy = policy.with_params(theta)
+            if baseline is not None:
+                b = ret if t == 0 else baseline * b + (1 - baseline) * ret
 
-    # replay what is stored (trials of this learner, in order) to rebuild θ and b
-    for t in range(data.n_trials):
-        if data.policies[data.policy_index[t]] is None:
-            continue
-        policy = data.policies[data.policy_index[t]]
-        theta = constraints.project(policy.params)
-        update(t, data.batch.subset(slice(t, t + 1)), float(data.batch.returns[t, source]))
-    for k in range(data.n_trials, n_trials):
-        rng = np.random.default_rng(_trial_seed(seed, k) if seed is not None else None)
-        trial = run_trial(env, policy, rng, seed=_trial_seed(seed, k))
-        store.append([trial], policy)
-        pid = policy_id_for(policy.to_spec())
-        it = Iteration(k + 1, policy, pid, trial.returns, None, None, None)
-        batch = TrialBatch.from_trials([trial], data.batch.n_actions, data.batch.n_observations, data.batch.sources)
-        update(k, batch, float(trial.returns[source]))
-        result.iterations.append(it)
-        result.n_trials = k + 1
-        if progress is not None:
-            progress(it)
-    result.best = policy
-    return result
+        # replay what is stored (trials of this learner, in order) to rebuild θ and b
+        for t in range(data.n_trials):
+            if data.policies[data.policy_index[t]] is None:
+                continue
+            policy = data.policies[data.policy_index[t]]
+            theta = constraints.project(policy.params)
+            update(t, data.batch.subset(slice(t, t + 1)), float(data.batch.returns[t, source]))
+        with _counting_interrupts(store, first, lambda: len(result.iterations)):
+            for k in range(data.n_trials, n_trials):
+                rng = np.random.default_rng(_trial_seed(seed, k) if seed is not None else None)
+                trial = run_trial(env, policy, rng, seed=_trial_seed(seed, k))
+                _append(store, trial, policy, first, len(result.iterations))
+                pid = policy_id_for(policy.to_spec())
+                it = Iteration(k + 1, policy, pid, trial.returns, None, None, None)
+                batch = TrialBatch.from_trials([trial], data.batch.n_actions, data.batch.n_observations, data.batch.sources)
+                update(k, batch, float(trial.returns[source]))
+                result.iterations.append(it)
+                result.n_trials = k + 1
+                if progress is not None:
+                    progress(it)
+        result.best = policy
+        return result

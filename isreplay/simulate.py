@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Callable
+from pathlib import Path
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -38,6 +39,22 @@ def run_trial(env, policy: Policy, rng: np.random.Generator, seed: int | None = 
     return Trial(obs_arr, np.asarray(actions, dtype=np.int64), np.stack(rewards), seed=seed)
 
 
+def iter_trials(
+    env,
+    policy: Policy,
+    n_trials: int,
+    seed: int | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> Iterator[Trial]:
+    """The trials of :func:`run_trials`, one at a time (a caller interrupted part way
+    keeps the finished ones)."""
+    rng = np.random.default_rng(seed)
+    for i in range(n_trials):
+        yield run_trial(env, policy, rng, None if seed is None else seed + i)
+        if progress is not None:
+            progress(i + 1)
+
+
 def run_trials(
     env,
     policy: Policy,
@@ -50,10 +67,25 @@ def run_trials(
     The policy's own randomness comes from a generator seeded with ``seed``, so a
     seeded run is reproducible.
     """
-    rng = np.random.default_rng(seed)
-    trials = []
-    for i in range(n_trials):
-        trials.append(run_trial(env, policy, rng, None if seed is None else seed + i))
-        if progress is not None:
-            progress(i + 1)
-    return trials
+    return list(iter_trials(env, policy, n_trials, seed, progress))
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C during a run that appends trials to a store, with what was kept.
+
+    ``kept``: trials this run appended; ``total``: trials the store holds now (``None``
+    if it could not be counted). A ``KeyboardInterrupt``, so code that does not know
+    it still stops.
+    """
+
+    def __init__(self, store: str | Path, kept: int, total: int | None):
+        super().__init__(store, kept, total)
+        self.store, self.kept, self.total = str(store), int(kept), total
+
+    def kept_message(self) -> str:
+        """E.g. ``12 trials from this run are in my-store (40 in all)``."""
+        n = f"{self.kept} trial{'' if self.kept == 1 else 's'} from this run {'is' if self.kept == 1 else 'are'}"
+        return f"{n} in {self.store}" + ("" if self.total is None else f" ({self.total} in all)")
+
+    def __str__(self) -> str:
+        return "interrupted: " + self.kept_message()
