@@ -19,14 +19,37 @@ Registered maps (:data:`FEATURE_MAPS`, looked up with :func:`get_feature_map`):
   6 features; "down" is the reference action with φ = 0.
 * ``"onehot:X:A"`` (a family, parsed from the name): one-hot observation × one-hot
   action, X·A features, as expressive as a table (the weight of (x, a) is the logit).
+* ``"linear:D:A"`` (a family): the robot's map generalised to any box observation of
+  D numbers and A actions: ψ(x) = (1, x₁, …, x_D), χ(a) = the indicators of actions
+  0..A−2, so φ(x, a) holds (1, x) in block a for a < A−1 and φ(x, A−1) = 0 (the last
+  action is the reference, its logit 0); (A−1)(D+1) features, and
+  π(a | x) ∝ exp(w_a · (1, x)). ``"linear:2:3"`` equals ``"robot"``. A bare
+  ``"linear"`` or ``"onehot"`` takes its sizes from the world's spaces
+  (:func:`resolve_feature_name`).
+
+Sizes are bounded: the features of one observation, A × F numbers, may not exceed
+:data:`MAX_FEATURE_ENTRIES` (10⁷), so ``onehot:X:A`` needs X·A² ≤ 10⁷ and
+``linear:D:A`` needs A(A−1)(D+1) ≤ 10⁷; larger sizes are refused with a
+:class:`PolicyError` before anything is allocated (a tabular policy suits large
+discrete worlds).
+
+A feature map of your own. Name it as ``"package.module:callable"`` or
+``"path/to/file.py:callable"`` (resolved by :mod:`isreplay.worlds.loading`; a
+relative path is read from the current directory). The callable takes no arguments
+and returns a :class:`FeatureMap`: any object with ``n_actions``, ``n_features``,
+``n_observations`` (an int for a discrete space, ``None`` for box observations) and
+``features(observations) -> [N, A, F]``; a :class:`ProductFeatureMap` built from ψ and
+χ is the easy way (``examples/my_features.py``). Its ``name`` becomes the reference
+itself, so a saved policy spec names where to load the map from again.
 """
 
 from __future__ import annotations
 
+import os
 import re
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Callable, Protocol, runtime_checkable
+from typing import Any, Callable, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -148,18 +171,68 @@ ROBOT = ProductFeatureMap(
 )
 
 
+#: The most numbers in the features of one observation (A actions × F features).
+MAX_FEATURE_ENTRIES = 10**7
+
+
+def check_feature_size(name: str, n_actions: int, n_features: int) -> None:
+    """Refuse a feature map whose one-observation block, A × F, exceeds :data:`MAX_FEATURE_ENTRIES`."""
+    if n_actions * n_features > MAX_FEATURE_ENTRIES:
+        raise PolicyError(
+            f"feature map {name!r} has {n_features} features x {n_actions} actions = "
+            f"{n_actions * n_features} numbers per observation, more than the limit of {MAX_FEATURE_ENTRIES}"
+            " (use a tabular policy for large discrete worlds)"
+        )
+
+
+def _onehot_rows(n: int) -> Callable[[np.ndarray], np.ndarray]:
+    def rows(x: np.ndarray) -> np.ndarray:
+        out = np.zeros((len(x), n))
+        out[np.arange(len(x)), x] = 1.0
+        return out
+
+    return rows
+
+
 @lru_cache(maxsize=None)
 def onehot_features(n_observations: int, n_actions: int) -> ProductFeatureMap:
     """One-hot observation × one-hot action: weight ``a * X + x`` is the logit of (x, a)."""
+    name = f"onehot:{n_observations}:{n_actions}"
     if n_observations < 1 or n_actions < 1:
         raise PolicyError(f"onehot features need positive sizes, got {n_observations} x {n_actions}")
-    eye = np.eye(n_observations)
+    check_feature_size(name, n_actions, n_observations * n_actions)
     return ProductFeatureMap(
-        name=f"onehot:{n_observations}:{n_actions}",
-        observation_features=lambda x: eye[x],
+        name=name,
+        observation_features=_onehot_rows(n_observations),
         n_observation_features=n_observations,
         action_features=np.eye(n_actions),
         n_observations=n_observations,
+    )
+
+
+def _affine_obs(x: np.ndarray) -> np.ndarray:
+    return np.concatenate([np.ones((len(x), 1)), x], axis=1)
+
+
+@lru_cache(maxsize=None)
+def linear_features(observation_dim: int, n_actions: int) -> ProductFeatureMap:
+    """ψ(x) = (1, x₁..x_D) × χ(a) = indicators of all actions but the last (thesis §3.2.1).
+
+    φ(x, a)[j (D+1) + i] = [a = j] ψ_i(x) for j < A−1, so the logit of action a < A−1 is
+    w_a · (1, x) and that of the last action is 0; F = (A−1)(D+1).
+    """
+    name = f"linear:{observation_dim}:{n_actions}"
+    if observation_dim < 1 or n_actions < 2:
+        raise PolicyError(
+            f"linear features need an observation of at least 1 number and at least 2 actions, got {name!r}"
+        )
+    check_feature_size(name, n_actions, (n_actions - 1) * (observation_dim + 1))
+    return ProductFeatureMap(
+        name=name,
+        observation_features=_affine_obs,
+        n_observation_features=observation_dim + 1,
+        action_features=np.eye(n_actions)[:, : n_actions - 1],
+        observation_dim=observation_dim,
     )
 
 
@@ -172,6 +245,7 @@ FEATURE_MAPS: dict[str, FeatureMap] = {
 #: Parametric families, named ``"family:int:int..."``.
 FEATURE_FAMILIES: dict[str, Callable[..., FeatureMap]] = {
     "onehot": onehot_features,
+    "linear": linear_features,
 }
 
 _FAMILY_NAME = re.compile(r"^([A-Za-z_][\w]*)((?::\d+)+)$")
@@ -185,8 +259,114 @@ def register_feature_map(fmap: FeatureMap) -> FeatureMap:
     return fmap
 
 
+def resolve_feature_name(
+    name: str, n_observations: int | None, observation_dim: int | None, n_actions: int
+) -> str:
+    """Fill in the sizes of a bare family name from the world's spaces.
+
+    ``"onehot"`` becomes ``"onehot:X:A"`` for a discrete space of X observations and
+    ``"linear"`` becomes ``"linear:D:A"`` for box observations of D numbers; any other
+    name is returned as it is.
+
+    Raises:
+        PolicyError: a bare family that does not fit the space.
+    """
+    if name == "onehot":
+        if n_observations is None:
+            raise PolicyError("onehot features need a discrete observation space; use --features linear for box observations")
+        return f"onehot:{n_observations}:{n_actions}"
+    if name == "linear":
+        if observation_dim is None:
+            raise PolicyError("linear features need box observations; use --features onehot for a discrete space")
+        return f"linear:{observation_dim}:{n_actions}"
+    return name
+
+
+class _NamedFeatureMap:
+    """A user's feature map under the reference it was loaded by (so specs name it)."""
+
+    def __init__(self, name: str, inner: FeatureMap):
+        self.name = name
+        self._inner = inner
+        self.n_actions = int(inner.n_actions)
+        self.n_features = int(inner.n_features)
+        self.n_observations = None if inner.n_observations is None else int(inner.n_observations)
+
+    def features(self, observations: np.ndarray) -> np.ndarray:
+        return self._inner.features(observations)
+
+
+#: Feature maps loaded from references, by reference (and, for files, path and mtime).
+_LOADED: dict[Any, FeatureMap] = {}
+
+
+def _check_loaded(ref: str, fmap: Any) -> FeatureMap:
+    if not isinstance(fmap, FeatureMap):
+        raise PolicyError(
+            f"feature map {ref!r}: the callable returned {type(fmap).__name__}, not a feature map "
+            "(an object with name, n_actions, n_features, n_observations and features())"
+        )
+    sizes = (fmap.n_actions, fmap.n_features)
+    if not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in sizes) or fmap.n_actions < 1 \
+            or fmap.n_features < 0:
+        raise PolicyError(f"feature map {ref!r}: n_actions and n_features must be integers (>= 1, >= 0), got {sizes}")
+    x = fmap.n_observations
+    if x is not None and (isinstance(x, bool) or not isinstance(x, (int, np.integer)) or x < 1):
+        raise PolicyError(f"feature map {ref!r}: n_observations must be a positive integer or None, got {x!r}")
+    check_feature_size(ref, int(fmap.n_actions), int(fmap.n_features))
+    return fmap if fmap.name == ref else _NamedFeatureMap(ref, fmap)
+
+
+def load_feature_map(ref: str) -> FeatureMap:
+    """The feature map made by ``callable()`` for ``"module:callable"`` or ``"file.py:callable"``.
+
+    Loaded once per reference (a file again when it changes); see the module docstring
+    for the contract.
+
+    Raises:
+        PolicyError: the module or file cannot be loaded, has no such callable, or the
+            callable fails or returns something that is not a feature map.
+    """
+    from isreplay.worlds.loading import load_module, split_reference
+
+    left, attr, is_file = split_reference(ref)
+    if not left:
+        raise PolicyError(f"feature map {ref!r} must be 'module:callable' or 'path/to/file.py:callable'")
+    key: Any = ref
+    if is_file:
+        try:
+            key = (ref, os.path.realpath(left), os.stat(left).st_mtime_ns)
+        except OSError:
+            pass  # load_module names the problem
+    if key in _LOADED:
+        return _LOADED[key]
+    try:
+        module = load_module(left, is_file, PolicyError)
+    except PolicyError as e:
+        raise PolicyError(f"feature map {ref!r}: {e}") from None
+    factory = getattr(module, attr, None)
+    if factory is None:
+        raise PolicyError(f"feature map {ref!r}: {'file' if is_file else 'module'} {left!r} has no attribute {attr!r}")
+    if not callable(factory):
+        raise PolicyError(f"feature map {ref!r}: {attr!r} is not callable")
+    try:
+        fmap = factory()
+    except PolicyError as e:
+        raise PolicyError(f"feature map {ref!r}: {e}") from None
+    except Exception as e:  # the user's code: any failure becomes one line
+        raise PolicyError(f"feature map {ref!r}: {attr}() failed: {type(e).__name__}: {e}") from None
+    fmap = _check_loaded(ref, fmap)
+    _LOADED[key] = fmap
+    return fmap
+
+
 def get_feature_map(name: str | FeatureMap) -> FeatureMap:
-    """The feature map called ``name`` (a registered map or a family like ``onehot:8:2``)."""
+    """The feature map called ``name``.
+
+    A registered map (:data:`FEATURE_MAPS`), a family with its sizes (``"onehot:8:2"``,
+    ``"linear:4:2"``), or a reference to user code (``"module:callable"``,
+    ``"path/to/file.py:callable"``, :func:`load_feature_map`).
+    """
     if isinstance(name, FeatureMap) and not isinstance(name, str):
         return name
     if not isinstance(name, str):
@@ -200,8 +380,14 @@ def get_feature_map(name: str | FeatureMap) -> FeatureMap:
             return FEATURE_FAMILIES[m.group(1)](*args)
         except TypeError:
             raise PolicyError(f"feature family {m.group(1)!r} does not take {len(args)} sizes ({name!r})") from None
+    family = name.partition(":")[0]
+    if family in FEATURE_FAMILIES:
+        sizes = "X:A (X observations" if family == "onehot" else "D:A (D numbers observed"
+        raise PolicyError(f"feature family {family!r} needs its sizes, as {family}:{sizes}, A actions), got {name!r}")
+    if ":" in name:
+        return load_feature_map(name)
     known = ", ".join(sorted(FEATURE_MAPS) + [f"{f}:..." for f in sorted(FEATURE_FAMILIES)])
-    raise PolicyError(f"unknown feature map {name!r} (known: {known})")
+    raise PolicyError(f"unknown feature map {name!r} (known: {known}; or 'module:callable', 'path/to/file.py:callable')")
 
 
 __all__ = [
@@ -211,8 +397,13 @@ __all__ = [
     "LEFTRIGHT_FULL",
     "ProductFeatureMap",
     "ROBOT",
+    "MAX_FEATURE_ENTRIES",
+    "check_feature_size",
     "get_feature_map",
+    "linear_features",
+    "load_feature_map",
     "onehot_features",
     "product_features",
     "register_feature_map",
+    "resolve_feature_name",
 ]

@@ -166,6 +166,7 @@ CASES: dict[str, Case] = {
     "boltzmann-leftright_full": _bz_leftright,
     "boltzmann-robot": _bz_robot,
     "boltzmann-onehot": _bz_onehot,
+    "boltzmann-linear": lambda rng: BoltzmannPolicy.random("linear:2:2", rng, bound=0.5),
     "mixture": _mixture,
     "mixture-robot": _mixture_robot,
 }

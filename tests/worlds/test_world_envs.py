@@ -219,7 +219,7 @@ def test_reward_sources_fallbacks():
     class OneSource(TwoSource):
         reward_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(1,))
 
-    assert reward_sources(TwoSource()) == ("reward1", "reward2")
+    assert reward_sources(TwoSource()) == ("reward0", "reward1")  # numbered like the vector (issue 17)
     assert reward_sources(OneSource()) == ("reward",)
 
 
