@@ -249,14 +249,17 @@ def store_summary(store: str | Path) -> dict:
 def exact_for_env(
     env_id: str, policy: Policy | str | Path, env_kwargs: dict | None = None, external_memory: int | None = None
 ) -> dict:
-    """Exact expected return per source of a policy on a finite world."""
+    """Exact expected return per source of a policy on a finite world (Markov chain), or on
+    a world with its own exact evaluator (``env.unwrapped.exact_returns``: the robot's
+    enumeration of its lattice of positions)."""
     from isreplay.exact import exact_returns
     from isreplay.worlds import finite_model, make_env, reward_sources
 
     env = make_env(env_id, env_kwargs, external_memory=external_memory)
     pol = _policy_arg(policy, getattr(env.unwrapped, "default_features", None))
     _check_fits(pol, env)
-    values = exact_returns(finite_model(env), pol)
+    own = getattr(env.unwrapped, "exact_returns", None)  # e.g. the robot's lattice enumeration
+    values = own(pol) if callable(own) and external_memory is None else exact_returns(finite_model(env), pol)
     return {
         "env": env_id,
         "env_kwargs": dict(env_kwargs or {}),
@@ -313,8 +316,11 @@ def policy_template(
         name = features or info.default_features or ("onehot" if obs.discrete else "linear")
         name = resolve_feature_name(name, obs.n if obs.discrete else None, None if obs.discrete else obs.dim, n_act)
         fmap = get_feature_map(name)
-        BoltzmannPolicy.zeros(fmap).check_spaces(obs.n if obs.discrete else None, n_act)
-        return BoltzmannPolicy.zeros(fmap), lambda rng: BoltzmannPolicy.random(fmap, rng)
+        from isreplay.policies.boltzmann import DEFAULT_BOUND
+
+        bound = getattr(fmap, "weight_bound", None) or DEFAULT_BOUND  # the features' own box, else [-2, 2]
+        BoltzmannPolicy.zeros(fmap, bound).check_spaces(obs.n if obs.discrete else None, n_act)
+        return BoltzmannPolicy.zeros(fmap, bound), lambda rng: BoltzmannPolicy.random(fmap, rng, bound)
     raise PolicyError(f"unknown policy class {policy_class!r} (choose from {', '.join(POLICY_CLASS_NAMES)})")
 
 

@@ -8,8 +8,9 @@ of that store (``F43.Job(..., warmup=store)``), 20 and 40 trials of their own.
 
 Fast tier: the exact facts the figures rest on (the three arms of the cooperate world,
 the weighted-sum switch points, the mixture line), the mixture of the learned pair and
-one weighted-sum learning run. Slow tier: joint maximisation at 0.5/0.5, the other
-weighted-sum runs and the robot constraint sweep. Claims not met at the measured
+one weighted-sum learning run; the robot sweep end to end and its claims. Slow tier:
+joint maximisation at 0.5/0.5, the other weighted-sum runs and the robot's bounded
+learning at c = 0.5. Claims not met at the measured
 budgets are ``xfail`` with the figures in the reason.
 """
 
@@ -124,10 +125,37 @@ def test_fig4_3_script_end_to_end(tmp_path):
 
 
 def test_fig4_5_script_end_to_end(tmp_path):
-    s = F45.main(["--trials", "5", "--constraints", "0.5", "1.0", "--seeds", "0", "--eval-trials", "500",
+    """The robot sweep through the CLI's own learning (``api.learn_in_env``), each policy
+    judged by Monte Carlo and exactly (≈ 3 s)."""
+    s = F45.main(["--trials", "5", "--bounds", "0.5", "1.0", "--seeds", "0", "--eval-trials", "500",
                   "--workers", "1", "--out", str(tmp_path), "--json"])
     assert (tmp_path / "fig4_5_robot.png").stat().st_size > 0
-    assert s["checks"]["n_runs"] == 2
+    assert s["checks"]["n_runs"] == s["checks"]["n_claimed"] == 2
+    for r in s["runs"]:
+        assert len(r["weights"]) == 6 and r["exact"]["max_states"] > 0
+        for k in ("goal", "collisions"):  # the exact value and 500 trials agree within 4 se (+0.02 for rare events)
+            mc = r["mc"][k]
+            assert abs(mc["value"] - r["exact"][k]) <= 4 * mc["stderr"] + 0.02, (k, r)
+    assert [row["goal_vs_reference"] is not None for row in s["checks"]["runs"]] == [True, True]
+
+
+def test_fig4_5_claims_are_decided_as_stated():
+    def run(c, seed, goal, coll):
+        return {"job": {"c": c, "seed": seed}, "mc": {"goal": {"value": goal, "stderr": 0.01},
+                                                      "collisions": {"value": -coll, "stderr": 0.005}}}
+
+    good = [run(c, 0, 0.8 * F45.REFERENCE[20][c], c - 0.05) for c in F45.CLAIM_BOUNDS]
+    assert F45.check(good)["holds"]
+    assert F45.check(good + [run(0.25, 0, 0.0, 0.9)])["holds"]  # 0.25 is reported, not claimed
+    off = [dict(r) for r in good]
+    off[1] = run(0.75, 0, 0.8 * F45.REFERENCE[20][0.75], 0.55)  # 0.2 inside its bound
+    assert F45.check(off)["n_within_tol"] == 4 and not F45.check(off)["holds"]
+    low = good[:2] + [run(1.0, 0, 0.7 * F45.REFERENCE[20][1.0], 0.95)] + good[3:]
+    c = F45.check(low)
+    assert c["n_goal_ok"] == 4 and c["monotone_goal_by_seed"][0] and not c["holds"]
+    dip = good[:2] + [run(1.0, 0, 6.9, 0.95), run(1.25, 0, 6.0, 1.2)] + good[4:]  # 6.0 >= 0.75 x 7.66
+    c = F45.check(dip)
+    assert c["n_goal_ok"] == 5 and not c["monotone_goal_by_seed"][0] and not c["holds"]
 
 
 # --------------------------------------------------------------------------- slow tier
@@ -142,11 +170,12 @@ def test_joint_half_half_reaches_18_on_both_sources(warm40):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "measured (seed 1, 100 trials, uniform init, 10k MC): c=0.5 -> 0.427 collisions (goal 9.44), within 0.15 "
-    "of the bound; c=1.0 -> 0.687 collisions (goal 9.07): the bound is met but 0.31 inside it, outside the "
-    "0.15 tolerance, and the goal is lower than at c=0.5 (the looser bound is not used)."))
-def test_robot_constraint_is_met_within_tolerance():
-    rs = [F45.run_job(F45.Job(c, 100, 1)) for c in (0.5, 1.0)]
-    chk = F45.check(rs, [0.5, 1.0])
-    assert chk["all_within_tol"], chk
+@pytest.mark.xfail(strict=True, reason=(
+    "issue 13's must-show, not met by learn as of commit 4e697d3 (measured, seed 0, 300 trials from an empty store, "
+    "10,000 MC trials): the policy learned under collisions>=-0.5 has 0.120 collisions and goal 0.077 "
+    "(target: collisions <= 0.65 and goal >= 3.0)"))
+def test_robot_learn_meets_the_bound_with_goal():
+    """``learn --maximize goal --constraint 'collisions>=-0.5' --trials 300`` on seed 0
+    (≈ 40 s): at most 0.65 expected collisions, goal at least 3.0."""
+    r = F45.run_job(F45.Job(0.5, 300, 0, eval_trials=10_000))
+    assert F45.collisions_of(r) <= 0.65 and r["mc"]["goal"]["value"] >= 3.0, r

@@ -101,6 +101,9 @@ class ProductFeatureMap:
     action_features: np.ndarray
     n_observations: int | None = None
     observation_dim: int | None = None
+    #: the half-width of the weight box that search uses by default with these features
+    #: (``None``: the Boltzmann default, 2, as in thesis §3.2.2)
+    weight_bound: float | None = None
     _chi: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -168,6 +171,9 @@ ROBOT = ProductFeatureMap(
     n_observation_features=3,
     action_features=np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]),  # left, right, down
     observation_dim=2,
+    # the reference frontier of shared/worlds.md is for |w| <= 20: the constrained optima
+    # are near-deterministic thresholds, out of reach in the default [-2, 2] box
+    weight_bound=20.0,
 )
 
 

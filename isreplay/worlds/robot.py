@@ -21,11 +21,16 @@ LEFT, RIGHT, DOWN = 0, 1, 2
 ACTION_NAMES = ("left", "right", "down")
 SOURCES = ("goal", "collisions")
 
-START = (1.0, 0.0)
-END = (1.0, -6.0)
+#: Start S and end E (shared/worlds.md, revised 2026-12-16): E lies half a unit behind
+#: the wall, so the goal region (the unit disc around E, x ≥ 0) is a sliver against it.
+START = (0.5, 0.0)
+END = (-0.5, -8.0)
 RADIUS = 1.0
 #: Slack on "within 1 unit": sums of ±√½ steps land on distance 1 up to rounding.
 DISTANCE_TOLERANCE = 1e-9
+#: Slack on the wall test ``x_new < -WALL_TOLERANCE``: round-off leaves a true x = 0 at
+#: about -1e-16 (0 + 1 + h - 1 - h), which a bare ``x_new < 0`` counts as a collision.
+WALL_TOLERANCE = 1e-9
 
 #: Probabilities of the intended move, the move rotated 45° counter-clockwise and the
 #: move rotated 45° clockwise (thesis fig 4.4: 50 %, 25 %, 25 %).
@@ -44,7 +49,8 @@ MOVES = np.array(
 )
 MOVES.setflags(write=False)
 
-#: Generous observation bounds: 20 unit steps from (1, 0) never leave them.
+#: Generous observation bounds: 20 unit steps from S = (0.5, 0) never leave them
+#: (x stays in [0, 20.5], y in [-20, 20]).
 OBSERVATION_LOW = np.array([0.0, -30.0])
 OBSERVATION_HIGH = np.array([30.0, 30.0])
 
@@ -57,6 +63,7 @@ def robot_step(
     end: np.ndarray = np.asarray(END),
     radius: float = RADIUS,
     count_arrival: bool = False,
+    wall_tolerance: float = WALL_TOLERANCE,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One step of n robots at once (shared/worlds.md, robot collision world).
 
@@ -66,18 +73,21 @@ def robot_step(
       actions: ``[n]`` integers, 0 = left, 1 = right, 2 = down.
       u: ``[n]`` uniforms in [0, 1) choosing the move: intended if u < 0.5, rotated 45°
         counter-clockwise if u < 0.75, else rotated 45° clockwise.
+      wall_tolerance: a move collides where it would end at ``x < -wall_tolerance``
+        (default 1e-9; 0 is the bare ``x < 0`` test, which round-off fools).
 
     Returns ``(position', stopped', reward [n, 2])``. A stopped robot does not move and
     pays nothing on ``collisions``. A move that would end at x < 0 ends at x = 0 (its
     y component is kept: the robot slides along the wall) and pays -1 on
-    ``collisions``. The robot stops where it is once its distance to ``end`` is at
-    most ``radius``. ``goal`` pays +1 for a step that *starts* within ``radius`` of
-    ``end`` (the step that arrives does not count), or, with ``count_arrival``, for a
-    step that *ends* there.
+    ``collisions`` (tested as ``x < -wall_tolerance``; a round-off negative x is set to
+    0 without a collision). The robot stops where it is once its distance to ``end``
+    is at most ``radius`` (+1e-9). ``goal`` pays +1 for a step that *starts* within
+    ``radius`` of ``end`` (the step that arrives does not count), or, with
+    ``count_arrival``, for a step that *ends* there.
     """
     turn = np.searchsorted(_TURN_CUM, u, side="right").clip(max=2)
     new = position + MOVES[actions, turn]
-    hit = (new[:, 0] < 0.0) & ~stopped
+    hit = (new[:, 0] < -wall_tolerance) & ~stopped
     new[:, 0] = np.maximum(new[:, 0], 0.0)
     new = np.where(stopped[:, None], position, new)
     near = np.hypot(new[:, 0] - end[0], new[:, 1] - end[1]) <= radius + DISTANCE_TOLERANCE
@@ -97,6 +107,7 @@ def robot_rollout(
     end: tuple[float, float] = END,
     radius: float = RADIUS,
     count_arrival: bool = False,
+    wall_tolerance: float = WALL_TOLERANCE,
 ) -> np.ndarray:
     """The ``[n_trials, 2]`` returns (goal, collisions) of n trials simulated together.
 
@@ -112,7 +123,9 @@ def robot_rollout(
         actions = np.asarray(choose(t, position.copy(), rng), dtype=np.int64)
         if actions.shape != (n_trials,) or (n_trials and (actions.min() < 0 or actions.max() > 2)):
             raise WorldError(f"choose() must return {n_trials} actions in 0..2, got shape {list(actions.shape)}")
-        position, stopped, reward = robot_step(position, stopped, actions, rng.random(n_trials), end_arr, radius, count_arrival)
+        position, stopped, reward = robot_step(
+            position, stopped, actions, rng.random(n_trials), end_arr, radius, count_arrival, wall_tolerance
+        )
         returns += reward
     return returns
 
@@ -122,11 +135,13 @@ class RobotCollisionEnv(gymnasium.Env):
 
     ## Description
     The plane with a wall along x = 0 (thesis §4.3.2, fig 4.4; geometry reconstructed
-    in ``shared/worlds.md``). The robot starts at S = (1, 0) and should reach the disc
-    of radius 1 around E = (1, -6). Each step it moves 1 unit: in the intended
-    direction with probability 0.5, rotated 45° to either side with probability 0.25
-    each. Once within 1 unit of E it stops there for the rest of the trial. Being
-    careful (moving away from the wall first) costs time at the goal.
+    in ``shared/worlds.md``). The robot starts at S = (0.5, 0) and should reach the
+    disc of radius 1 around E = (-0.5, -8), which lies half a unit behind the wall: the
+    goal region is the sliver of that disc with x ≥ 0, against the wall. Each step it
+    moves 1 unit: in the intended direction with probability 0.5, rotated 45° to
+    either side with probability 0.25 each. Once within 1 unit of E it stops there for
+    the rest of the trial. Reaching the goal means going to the wall, with some risk
+    of hitting it; being careful (keeping away from the wall) costs time at the goal.
 
     ## Action Space
     ``Discrete(3)``: 0 = left (-x), 1 = right (+x), 2 = down (-y).
@@ -141,11 +156,16 @@ class RobotCollisionEnv(gymnasium.Env):
     * ``goal``: +1 for every step the robot spends within 1 unit of E, i.e. for every
       step t that *starts* there (distance ≤ 1, up to 1e-9 of rounding). The step on
       which it arrives does not count (``count_arrival=True`` counts it too).
-    * ``collisions``: -1 for every step whose move would cross the wall; the robot
-      ends that step at x = 0, keeping the move's y component.
+    * ``collisions``: -1 for every step whose move would cross the wall (end at
+      x < -1e-9, a tolerance for round-off); the robot ends that step at x = 0, keeping
+      the move's y component.
+
+    So goal = T - min(arrival step, T), and the expected time to the goal is
+    T - E[goal]. :meth:`exact_returns` gives the expected returns of a reactive policy
+    exactly (:mod:`isreplay.worlds.robot_exact`).
 
     ## Starting State
-    (1, 0).
+    (0.5, 0).
 
     ## Episode End
     Truncates after ``horizon`` (default 20) actions; never terminates (a stopped
@@ -219,6 +239,13 @@ class RobotCollisionEnv(gymnasium.Env):
         """``[n_trials, 2]`` returns of this world simulated for all trials at once (:func:`robot_rollout`)."""
         return robot_rollout(choose, n_trials, rng, self._horizon, count_arrival=self.count_arrival)
 
+    def exact_returns(self, policy: Any) -> np.ndarray:
+        """Exact expected returns (goal, collisions) of ``policy`` in this world, by
+        enumerating the lattice of reachable positions (:func:`~isreplay.worlds.robot_exact.robot_exact_returns`)."""
+        from isreplay.worlds.robot_exact import robot_exact_returns
+
+        return robot_exact_returns(policy, self._horizon, count_arrival=self.count_arrival)
+
     def render(self) -> str | None:
         if self.render_mode != "ansi":
             return None
@@ -229,4 +256,4 @@ class RobotCollisionEnv(gymnasium.Env):
         return f"t={self._t}/{self._horizon} x={x:.3f} y={y:.3f}{flag}\n"
 
 
-__all__ = ["RobotCollisionEnv", "robot_rollout", "robot_step", "MOVES", "SOURCES"]
+__all__ = ["RobotCollisionEnv", "robot_rollout", "robot_step", "MOVES", "SOURCES", "START", "END", "WALL_TOLERANCE"]
