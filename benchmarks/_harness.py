@@ -182,6 +182,46 @@ def run_one(spec: RunSpec) -> RunResult:
     )
 
 
+def cli_reading(env_id: str, policy_class: str, seed: int, budgets: Sequence[int], **learn_kwargs) -> dict[int, float]:
+    """What a user gets: for each budget n, ``isreplay learn ENV --policy-class C --trials n
+    --seed S --out p.json`` from an empty store (``api.learn_in_env``, the CLI's own call),
+    and the exact expected return (first source) of the policy it writes."""
+    import shutil
+
+    from isreplay.api import learn_in_env
+    from isreplay.exact import exact_returns
+    from isreplay.worlds import finite_model, make_env
+
+    model = finite_model(make_env(env_id, learn_kwargs.get("env_kwargs"), learn_kwargs.get("external_memory")))
+    out = {}
+    for n in budgets:
+        d = tempfile.mkdtemp(prefix="isreplay-cli-")
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                result, _ = learn_in_env(env_id, Path(d) / "store", policy_class, n, seed=seed, **learn_kwargs)
+            out[n] = float(exact_returns(model, result.best)[0])
+        finally:
+            shutil.rmtree(d, ignore_errors=True)
+    return out
+
+
+def _cli_reading_job(args):
+    env_id, policy_class, seed, budgets, kwargs = args
+    return seed, cli_reading(env_id, policy_class, seed, budgets, **kwargs)
+
+
+def cli_readings(env_id: str, policy_class: str, seeds: Sequence[int], budgets: Sequence[int],
+                 workers: int = MAX_WORKERS, **learn_kwargs) -> dict[int, dict[int, float]]:
+    """:func:`cli_reading` for every seed, over at most :data:`MAX_WORKERS` processes."""
+    jobs = [(env_id, policy_class, s, tuple(budgets), learn_kwargs) for s in seeds]
+    workers = max(1, min(int(workers), MAX_WORKERS, len(jobs)))
+    if workers == 1:
+        return dict(map(_cli_reading_job, jobs))
+    with ProcessPoolExecutor(workers) as pool:
+        return dict(pool.map(_cli_reading_job, jobs))
+
+
 def run_many(specs: Sequence[RunSpec], workers: int = MAX_WORKERS,
              progress: Callable[[RunResult], None] | None = None) -> list[RunResult]:
     """Run ``specs`` over at most :data:`MAX_WORKERS` processes; results in spec order.

@@ -10,11 +10,14 @@ same data, as in the thesis), so what differs is the greedy optimum of each esti
 its exact return after 5, 10 and 50 trials is reported for all four settings (for
 greedy runs, the policy chosen for the next trial).
 
-Claim checked (issue): with greedy choice and the normalised estimator, the exact
-return reaches ≥ 95% of 70.093 within 10 trials in ≥ 8 of 10 seeds; two readings, the
-best policy tried in trials 1..10 and the policy chosen at trial 10.
+Claim checked (issue 13), by the CLI's own reading: ``isreplay learn
+isreplay/LeftRight-v0 --policy-class tabular --trials n --seed S --out p.json`` from an
+empty store writes a policy worth ≥ 95% of 70.093 (exactly) for at least 8 of seeds
+0–9 at n = 10 and 9 of them at n = 20, 30 and 50. ``--first-seed 100 --runs 40`` gives
+the held-out check. The curves also show the best policy tried in trials 1..10 and the
+policy used at trial 10.
 
-    python benchmarks/fig2_4_leftright.py [--runs 10] [--trials 50] [--out DIR] [--json]
+    python benchmarks/fig2_4_leftright.py [--runs 10] [--first-seed 0] [--trials 50] [--out DIR] [--json]
 """
 
 from __future__ import annotations
@@ -30,6 +33,8 @@ ENV = "isreplay/LeftRight-v0"
 OPTIMUM = 70.093
 TARGET = 0.95 * OPTIMUM
 WITHIN = 10
+#: the CLI reading's budgets and how many of 10 seeds must reach TARGET at each
+CLI_BUDGETS = {10: 8, 20: 9, 30: 9, 50: 9}
 
 SETTINGS = {
     "greedy, normalized": dict(explore="greedy", normalized=True),
@@ -38,21 +43,27 @@ SETTINGS = {
 }
 
 
-def specs(runs: int, trials: int) -> list[H.RunSpec]:
+def specs(runs: int, trials: int, first_seed: int = 0) -> list[H.RunSpec]:
     ck = tuple(n for n in (5, 10, 50) if n <= trials)
     out = []
     for label, kw in SETTINGS.items():
         est = (True, False) if kw["explore"] == "random" else (kw["normalized"],)
-        for seed in range(runs):
+        for seed in range(first_seed, first_seed + runs):
             out.append(H.RunSpec(ENV, "tabular", trials, seed, init="cli", checkpoints=ck,
                                  checkpoint_estimators=est, label=label, **kw))
     return out
 
 
 def main(argv=None) -> int:
-    args = H.base_parser(__doc__, runs=10, trials=50).parse_args(argv)
+    parser = H.base_parser(__doc__, runs=10, trials=50)
+    parser.add_argument("--first-seed", type=int, default=0, help="first seed (default 0; 100 for the held-out check)")
+    args = parser.parse_args(argv)
     t0 = time.perf_counter()
-    results = H.run_many(specs(args.runs, args.trials), args.workers)
+    seeds = list(range(args.first_seed, args.first_seed + args.runs))
+    budgets = [n for n in CLI_BUDGETS if n <= args.trials]
+    cli = H.cli_readings(ENV, "tabular", seeds, budgets, args.workers)
+    cli_wall = time.perf_counter() - t0
+    results = H.run_many(specs(args.runs, args.trials, args.first_seed), args.workers)
     wall = time.perf_counter() - t0
     by = {label: [r for r in results if r.spec.label == label] for label in SETTINGS}
     curves = {label: H.curves_of(rs) for label, rs in by.items()}
@@ -85,6 +96,9 @@ def main(argv=None) -> int:
         "at_trials": {label: H.summary_at(c, [1, 5, 10, 20, args.trials]) for label, c in curves.items()},
         "estimate_optimum_exact": ck,
         "claim_greedy_normalized_95pct_within_10": {**reach, "required": math.ceil(0.8 * args.runs), "per_seed": per_seed},
+        "cli_reading": {"budgets": budgets, "exact_of_out": {s: cli[s] for s in seeds},
+                        "reaching": {n: sum(cli[s][n] >= TARGET for s in seeds) for n in budgets},
+                        "required_of_10": {n: CLI_BUDGETS[n] for n in budgets}, "wall_seconds": cli_wall},
         "png": str(path),
         "runs_detail": [H.run_record(r) for r in results],
     }
@@ -106,6 +120,14 @@ def main(argv=None) -> int:
                   [[d["seed"], f"{d['best_within_10']:.2f}", f"{d['at_trial_10']:.2f}",
                     d["first_trial_reaching"] or "never", f"{d['final']:.2f}"] for d in per_seed],
                   f"Greedy, normalized: per seed (target {TARGET:.2f} = 95% of {OPTIMUM})")
+    H.print_table(["seed"] + [f"learn --trials {n} --out" for n in budgets],
+                  [[s] + [f"{cli[s][n]:.2f}" for n in budgets] for s in seeds],
+                  "CLI reading: exact return of the policy `isreplay learn --trials n --out` writes (empty store)")
+    for n in budgets:
+        got = report["cli_reading"]["reaching"][n]
+        need_n = math.ceil(CLI_BUDGETS[n] * len(seeds) / 10)
+        print(f"claim (CLI reading, --trials {n}): {got}/{len(seeds)} reach {TARGET:.2f} "
+              f"(need ≥ {need_n}) -> {'holds' if got >= need_n else 'NOT met'}")
     need = math.ceil(0.8 * reach["runs"])
     ok = reach["best"] >= need
     print(f"claim (≥ {need}/{reach['runs']} reach {TARGET:.2f} within {WITHIN} trials): "

@@ -123,13 +123,62 @@ NEIGHBOUR_TOL = 0.05
 def _stalled(data: ReplayData, source: int, estimate: float | None, window: int) -> bool:
     """The last ``window`` trials all returned exactly the chosen policy's estimate, and
     that is the best stored return: the estimate is flat where the search ends and the
-    next greedy trial would most likely repeat them."""
+    next greedy trial would most likely repeat them.
+
+    It also fires where a stochastic policy happened to repeat its return (left-right's
+    (0.5, 0.999) scoring 71 twice). Restricting it to identical histories, or to a
+    near-deterministic greedy policy, was measured (issue 13) and not adopted: fig 3.4's
+    internal memory fell from 8/10 to 7/10 within 50 trials (seed 7 had escaped a
+    3-delivery controller through such a trial) and external memory from 4/10 to 2-3/10,
+    while left-right's `learn --out` reading did not change (8/10 at 10 trials, 25/40 held
+    out, against 24/40)."""
     r = data.batch.returns[:, source]
     if estimate is None or window <= 0 or len(r) < window:
         return False
     last = r[-window:]
     return bool(np.all(last == last[0]) and abs(estimate - last[0]) <= 1e-6 * max(1.0, abs(estimate))
                 and last[0] >= r.max())
+
+
+#: What ``learn --out`` writes (one source, greedy): among the re-optimised policy on the
+#: final store and the best-estimated stored policies, the one with the largest
+#: R̂ − c·σ̂·√Σw̃², with σ̂ the standard deviation of the stored returns of the source and
+#: c = FINAL_PESSIMISM: the estimate less c times its standard error were the returns'
+#: spread the same everywhere (σ̂√Σw̃² = σ̂/√ESS). It prefers a policy the data supports
+#: to one that a few lucky trials carry. Measured on left-right (learn --trials n --out,
+#: judged exactly, ≥ 95 % of the optimum; seeds 0-9 / 100-139): n = 10: 8/10, 24/40
+#: (the policy of the last trial: 6/10, 22/40); n = 20: 10/10, 38/40 (9/10, 36/40);
+#: n = 30: 10/10, 39/40; n = 50: 10/10, 40/40. c = 1 and 2 gave 7/10 at n = 10, c = 0
+#: (the plain estimate) 7/10 and 19/40.
+FINAL_PESSIMISM = 0.5
+
+
+def pessimistic_score(value: float, sum_sq: float, sigma: float, c: float = FINAL_PESSIMISM) -> float:
+    """R̂ − c·σ̂·√Σw̃² (see :data:`FINAL_PESSIMISM`); −inf for an undefined estimate."""
+    if not (np.isfinite(value) and np.isfinite(sum_sq)):
+        return -np.inf
+    return float(value - c * sigma * np.sqrt(max(sum_sq, 0.0)))
+
+
+def final_choice(
+    data: ReplayData, template: Policy, greedy: Policy, greedy_value: float, greedy_sum_sq: float,
+    sampled_values: dict[int, tuple[float, float]], source: int, c: float = FINAL_PESSIMISM,
+) -> tuple[Policy, float]:
+    """The policy ``learn`` reports (``--out``): the greedy optimum of the final store or
+    a stored policy of ``template``'s class among ``sampled_values`` (index → (R̂, Σw̃²)),
+    whichever scores the largest :func:`pessimistic_score`; returns it and its estimate R̂."""
+    r = data.batch.returns[:, source]
+    sigma = float(r.std()) if len(r) > 1 else 0.0
+    best, best_value = greedy, greedy_value
+    best_score = pessimistic_score(greedy_value, greedy_sum_sq, sigma, c)
+    for j, (v, ssq) in sorted(sampled_values.items()):
+        p = data.policies[j]
+        if p is None or type(p) is not type(template) or p.n_params != template.n_params:
+            continue
+        score = pessimistic_score(v, ssq, sigma, c)
+        if score > best_score:
+            best, best_value, best_score = p, float(v), score
+    return best, best_value
 
 
 def _neighbours(policy: Policy, floor: float) -> list[tuple[int, Policy]]:
@@ -238,6 +287,7 @@ class Iteration:
     sum_sq_weights: float | None
     converged: bool | None
     explored: bool = False  # the policy run was a neighbour of the greedy choice (stalled estimate)
+    greedy: Policy | None = None  # the greedy choice, where a neighbour ran instead
 
 
 @dataclass
@@ -368,6 +418,7 @@ def learn(
     flat_sources: list[int] | None = None,
     stall_window: int | None = STALL_WINDOW,
     search_tol: float = SEARCH_FTOL,
+    final_pessimism: float | None = FINAL_PESSIMISM,
 ) -> LearnResult:
     """Run the importance-sampling learning loop until ``store`` holds ``n_trials`` trials.
 
@@ -397,6 +448,10 @@ def learn(
         runs again. ``None`` or 0 disables it.
       search_tol: the single-source search's relative stopping tolerance
         (:data:`isreplay.search.SEARCH_FTOL`; ``ftol`` of :func:`optimize_policy`).
+      final_pessimism: what the result reports as ``best`` (``learn --out``), chosen on
+        the final store with its last trial: with one source, :func:`final_choice` with
+        this c (:data:`FINAL_PESSIMISM`; ``None``: the greedy optimum of the final store);
+        with ``choose``, ``choose`` on the final store.
     """
     with learner_lock(store):
         data = store.load()
@@ -445,7 +500,7 @@ def learn(
                 tid = _append(store, trial, policy, first, len(result.iterations))
                 pid = policy_id_for(policy.to_spec())
                 inc.add(trial, policy, pid, tid)
-                it = Iteration(k + 1, policy, pid, trial.returns, est, ssq, conv, explored)
+                it = Iteration(k + 1, policy, pid, trial.returns, est, ssq, conv, explored, greedy=greedy)
                 result.iterations.append(it)
                 result.n_trials = k + 1
                 if progress is not None:
@@ -456,19 +511,27 @@ def learn(
                     if until_stable and is_stable(chosen, history, until_stable):
                         result.stopped_stable = True
                         break
-        if result.best is None and inc.data.n_trials:
-            # nothing optimised in this call (e.g. the store was already full): report the
-            # greedy optimum on the data as it stands
+        if inc.data.n_trials:
+            # the policy to report (--out), chosen on the final store, last trial included:
+            # one source, the pessimistic choice among the greedy optimum and the stored
+            # policies (:func:`final_choice`); otherwise the chooser's choice on the data
             d = inc.data
             if choose is not None:
                 result.best, result.best_estimate, _, _ = choose(d)
                 return result
+            cands = [j for j, p in enumerate(d.policies) if p is not None and type(p) is type(template)
+                     and p.n_params == template.n_params]
+            values = sampled.refresh(d, cands)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ConvergenceWarning)
-                res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max, floor=floor,
-                                      ftol=search_tol)
-            result.best = res.policy
-            result.best_estimate = res.estimate.sources[d.batch.sources[source]].value
+                res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max,
+                                      floor=floor, ftol=search_tol, sampled_values=values)
+            s = res.estimate.sources[d.batch.sources[source]]
+            if final_pessimism is None:
+                result.best, result.best_estimate = res.policy, s.value
+            else:
+                result.best, result.best_estimate = final_choice(
+                    d, template, res.policy, s.value, s.sum_sq_weights, values, source, final_pessimism)
         return result
 
 

@@ -263,7 +263,7 @@ def test_a_stalled_estimate_makes_the_loop_try_a_neighbour(tmp_path, window, exp
     assert it.estimate == pytest.approx(11.0, rel=1e-9)
     assert it.explored is explored
     assert (r.to_dict(("deliveries",))["neighbour_trials"] == [4]) is explored
-    greedy = r.best
+    greedy = it.greedy if explored else it.policy
     differs = int(np.sum([not np.allclose(it.policy.params[s:e], greedy.params[s:e])
                           for s, e in greedy.constraints().blocks]))
     assert differs == (1 if explored else 0)
@@ -282,3 +282,32 @@ def test_a_stalled_loop_tries_each_neighbour_once(tmp_path):
     for i in range(len(tried)):
         for j in range(i):
             assert np.abs(tried[i] - tried[j]).max() > NEIGHBOUR_TOL
+
+
+def test_final_choice_prefers_the_supported_policy_to_the_lucky_one(tmp_path):
+    """What `learn --out` writes (one source): the largest R̂ − c·σ̂·√Σw̃² among the greedy
+    optimum and the stored policies. A greedy optimum whose estimate one lucky trial
+    carries (Σw̃² = 1) loses to a stored policy that eight trials support."""
+    from isreplay.estimators import MixtureEstimator
+    from isreplay.learn import FINAL_PESSIMISM, final_choice, pessimistic_score
+
+    env = make_env(LR)
+    store = _store(tmp_path, env)
+    rng = np.random.default_rng(0)
+    steady = TabularPolicy([[0.4, 0.6], [0.99, 0.01]])
+    for s in range(8):
+        store.append([run_trial(env, steady, rng, seed=s)], steady)
+    data = store.load()
+    r = data.batch.returns[:, 0]
+    sigma = float(r.std())
+    assert sigma > 0
+    est = MixtureEstimator().estimate(steady, data).sources["reward"]
+    v, ssq = est.value, est.sum_sq_weights
+    assert ssq == pytest.approx(1 / 8)
+    # an estimate 0.2 σ̂ higher, that one trial carries: worse by c = 0.5 (0.5 − 0.5/√8 > 0.2)
+    lucky, lucky_value, lucky_ssq = TabularPolicy([[0.9, 0.1], [0.9, 0.1]]), v + 0.2 * sigma, 1.0
+    assert pessimistic_score(v, ssq, sigma) == pytest.approx(v - FINAL_PESSIMISM * sigma * np.sqrt(1 / 8))
+    best, value = final_choice(data, steady, lucky, lucky_value, lucky_ssq, {0: (v, ssq)}, 0)
+    assert np.allclose(best.params, steady.params) and value == pytest.approx(v)
+    best0, value0 = final_choice(data, steady, lucky, lucky_value, lucky_ssq, {0: (v, ssq)}, 0, c=0.0)
+    assert best0 is lucky and value0 == lucky_value  # c = 0: the plain estimate decides

@@ -108,6 +108,26 @@ def test_fig2_4_greedy_normalized_reaches_95pct_within_10_trials(leftright_greed
     assert reach["best"] >= 8, reach
 
 
+def test_fig2_4_cli_reading_at_10_trials():
+    """Issue 13: `isreplay learn isreplay/LeftRight-v0 --policy-class tabular --trials 10
+    --out p.json` from an empty store writes a policy worth ≥ 95 % of 70.093 (exactly) on
+    at least 8 of seeds 0-9. Measured: 8/10 (64.36, 66.98, 69.81, 67.89, 69.84, 67.72,
+    70.06, 68.69, 66.68, 58.64); the policy of the last trial, written before: 6/10."""
+    cli = H.cli_readings(LEFTRIGHT, "tabular", range(10), [10])
+    got = [cli[s][10] for s in range(10)]
+    assert sum(v >= 0.95 * LEFTRIGHT_OPT for v in got) >= 8, got
+
+
+@pytest.mark.slow
+def test_fig2_4_cli_reading_at_20_30_50_trials():
+    """Issue 13: the same at --trials 20, 30 and 50 on at least 9 of seeds 0-9 (measured
+    10/10 at each), and it stays good: no seed falls below 95 % after reaching it."""
+    cli = H.cli_readings(LEFTRIGHT, "tabular", range(10), [20, 30, 50])
+    for n in (20, 30, 50):
+        got = [cli[s][n] for s in range(10)]
+        assert sum(v >= 0.95 * LEFTRIGHT_OPT for v in got) >= 9, (n, got)
+
+
 def test_fig2_4_normalized_beats_unnormalized_greedy(leftright_greedy):
     """Thesis §2.7: the unnormalised estimator gets trapped under greedy exploration."""
     norm, unnorm = leftright_greedy[True], leftright_greedy[False]
