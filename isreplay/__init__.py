@@ -28,6 +28,24 @@ from isreplay.worlds import WORLDS, ExternalMemory, finite_model, make_env
 
 __version__ = "0.1.0"
 
+#: Public names imported on first use, so that ``import isreplay`` (and every CLI
+#: command) does not pay for polars and the importers.
+_LAZY = {
+    "PerDecisionEstimator": "isreplay.per_decision",
+    "export_minari": "isreplay.io",
+    "export_steps": "isreplay.io",
+    "import_minari": "isreplay.io",
+    "import_steps": "isreplay.io",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'isreplay' has no attribute {name!r}")
+
 __all__ = [
     "Axis",
     "BoltzmannPolicy",
@@ -43,6 +61,11 @@ __all__ = [
     "finite_model",
     "make_env",
     "optimize_policy",
+    "PerDecisionEstimator",
+    "export_minari",
+    "export_steps",
+    "import_minari",
+    "import_steps",
     "Constraints",
     "Controller",
     "Estimate",

@@ -202,6 +202,27 @@ def segment_sum(values: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     return out
 
 
+def segment_cumsum(values: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Running sums of ``values`` (``(N, ...)``) within each segment given by ``offsets``.
+
+    Entry ``s`` of segment ``i`` is Σ of ``values[offsets[i] : s + 1]``. ``-inf`` entries
+    (log-probabilities of impossible steps) make the rest of their segment ``-inf``,
+    never ``nan``.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    lengths = np.diff(offsets)
+    start = np.repeat(offsets[:-1], lengths)
+    neg = np.isneginf(v)
+    cs = np.cumsum(np.where(neg, 0.0, v), axis=0)
+    before = np.concatenate([np.zeros((1,) + v.shape[1:]), cs])[start]
+    out = cs - before
+    if neg.any():
+        hits = np.cumsum(neg, axis=0)
+        hits_before = np.concatenate([np.zeros((1,) + v.shape[1:], dtype=hits.dtype), hits])[start]
+        out[hits - hits_before > 0] = -np.inf
+    return out
+
+
 def gather_steps(offsets: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Step indices of the trials ``index`` and the new offsets of those trials, vectorised."""
     lengths = np.diff(offsets)[index]

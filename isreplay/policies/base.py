@@ -260,6 +260,13 @@ class Policy(abc.ABC):
         """
         return np.stack([p.log_likelihood(batch) for p in policies], axis=1)
 
+    def prefix_log_likelihood(self, batch: TrialBatch) -> np.ndarray:
+        """log A_t(h, π) for every step t of every trial, flat ``(N,)`` as the batch's steps:
+        the agent's factor of the history's first t + 1 steps (per-decision importance
+        sampling, :mod:`isreplay.per_decision`); the last step of a trial gives
+        :meth:`log_likelihood`. Classes without it raise :class:`PolicyError`."""
+        raise PolicyError(f"policy class {self.kind!r} has no prefix likelihoods (per-decision estimators need them)")
+
     # ------------------------------------------------------------- acting
     def initial_state(self, rng: np.random.Generator) -> Any:
         """Internal state at the start of a trial (``None`` for reactive policies)."""

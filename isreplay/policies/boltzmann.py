@@ -145,6 +145,14 @@ class BoltzmannPolicy(Policy):
         steps = logp[np.arange(batch.n_steps_total), batch.actions]
         return segment_sum(steps, batch.offsets)
 
+    def prefix_log_likelihood(self, batch: TrialBatch) -> np.ndarray:
+        """log A_t(h, w) = Σ_{s≤t} log π(x_s, a_s) for every step (flat, ``(N,)``)."""
+        from isreplay.data import segment_cumsum
+
+        self._check_batch(batch)
+        logp = self.log_probabilities(batch.observations)
+        return segment_cumsum(logp[np.arange(batch.n_steps_total), batch.actions], batch.offsets)
+
     def log_likelihood_grad(self, batch: TrialBatch) -> tuple[np.ndarray, np.ndarray]:
         """(log A, Σ_t [φ_{x_t,a_t} − Σ_{a'} π(x_t, a') φ_{x_t,a'}]) per trial (thesis §3.2.1)."""
         self._check_batch(batch)

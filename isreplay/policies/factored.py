@@ -142,6 +142,14 @@ class FactoredPolicy(Policy):
         self._check_batch(batch)
         return counts_log_likelihood(batch, self._joint_log(_safe_log(self._theta)))
 
+    def prefix_log_likelihood(self, batch: TrialBatch) -> np.ndarray:
+        """log A_t(h, π) = Σ_{s≤t} Σ_f log π_f(x_s, a_{s,f}) for every step (flat, ``(N,)``)."""
+        from isreplay.data import segment_cumsum
+
+        self._check_batch(batch)
+        joint = self._joint_log(_safe_log(self._theta)).reshape(self.n_observations, self.n_actions)
+        return segment_cumsum(joint[batch.observations, batch.actions], batch.offsets)
+
     def log_likelihood_grad(self, batch: TrialBatch) -> tuple[np.ndarray, np.ndarray]:
         """∂ log A / ∂π_f(x, v) = N_h(x, a_f = v) / π_f(x, v)."""
         logp = self.log_likelihood(batch)

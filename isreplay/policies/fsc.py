@@ -376,6 +376,27 @@ class FSCPolicy(Policy):
             grad[idx] = np.concatenate([da.reshape(len(idx), -1), dm.reshape(len(idx), -1), d0], axis=1)
         return loglik, grad
 
+    def prefix_log_likelihood(self, batch: TrialBatch) -> np.ndarray:
+        """log A_t(h, π) = Σ_{s≤t} log c_s for every step (flat, ``(N,)``): the scaled forward
+        recursion's normalisers c_s (:func:`fsc_forward`) multiply to the likelihood of the
+        first t + 1 actions, p(a_0..a_t | x_0..x_t) = Σ_m α_t(m) (thesis §3.1.3)."""
+        self._check_batch(batch)
+        obs, act, mask = batch.padded
+        out = np.empty(batch.n_steps_total)
+        m_n = self.n_memory
+        for idx in _chunks(batch.lengths, m_n):
+            t_c = int(batch.lengths[idx].max(initial=0))
+            if t_c == 0:
+                continue
+            o, a, k = (v[idx, :t_c].T for v in (obs, act, mask))  # [T, n_c]
+            emis = self._ap[o, :, a]  # [T, n_c, M]
+            _, _, c = fsc_forward(np.broadcast_to(self._p0, (len(idx), m_n)), emis, self._pm, o, k, keep=False)
+            with np.errstate(divide="ignore"):
+                cum = np.cumsum(np.log(c), axis=0)
+            tt, jj = np.nonzero(k)
+            out[batch.offsets[idx][jj] + tt] = cum[tt, jj]
+        return out
+
     @classmethod
     def log_likelihood_many(cls, policies: Sequence["FSCPolicy"], batch: TrialBatch) -> np.ndarray:
         """One forward pass over all (policy, trial) rows; policies of equal shape are stacked."""

@@ -116,6 +116,13 @@ class MixturePolicy(Policy):
     def log_likelihood(self, batch: TrialBatch) -> np.ndarray:
         return mixture_log_likelihood(self.log_weights, self.component_log_likelihoods(batch))
 
+    def prefix_log_likelihood(self, batch: TrialBatch) -> np.ndarray:
+        """log A_t(h, mix) = log Σ_k α_k A_t(h, π_k) for every step (flat, ``(N,)``): the
+        component is drawn once per trial, so each prefix's likelihood is the mixture of
+        the components' prefix likelihoods (thesis §4.2.1)."""
+        comps = np.stack([c.prefix_log_likelihood(batch) for c in self._components], axis=1)
+        return mixture_log_likelihood(self.log_weights, comps)
+
     def log_likelihood_grad(self, batch: TrialBatch) -> tuple[np.ndarray, np.ndarray]:
         lls, grads = zip(*(c.log_likelihood_grad(batch) for c in self._components))
         comp_ll = np.stack(lls, axis=1)

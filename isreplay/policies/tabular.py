@@ -103,6 +103,13 @@ class TabularPolicy(Policy):
         self._check_batch(batch)
         return counts_log_likelihood(batch, self.log_probs.ravel())
 
+    def prefix_log_likelihood(self, batch: TrialBatch) -> np.ndarray:
+        """log A_t(h, π) = Σ_{s≤t} log π(x_s, a_s) for every step (flat, ``(N,)``)."""
+        from isreplay.data import segment_cumsum
+
+        self._check_batch(batch)
+        return segment_cumsum(self.log_probs[batch.observations, batch.actions], batch.offsets)
+
     def log_likelihood_grad(self, batch: TrialBatch) -> tuple[np.ndarray, np.ndarray]:
         """∂ log A / ∂π(x, a) = N_h(x, a) / π(x, a)."""
         logp = self.log_likelihood(batch)
