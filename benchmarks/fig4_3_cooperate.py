@@ -1,46 +1,35 @@
 """Thesis fig 4.3: joint maximisation vs the weighted sum vs the mixture of optima (cooperate world).
 
-Design (every learned policy is judged by its *exact* expected return on both sources,
-dynamic programming on the world's finite model):
+Every learned policy is what ``isreplay learn`` gives: one run of the CLI's own learning,
+``isreplay.api.learn_in_env``, from an empty store, per method, source-1 weight w and
+seed, and the policy it writes (``--out``) is judged by its *exact* expected return on
+both sources (dynamic programming on the world's finite model):
 
-1. **Per-source runs** (step 1 of the mixture and of the joint method, thesis fig 4.1):
-   per seed, single-source greedy learning of source 1 for ``--warmup`` trials, then of
-   source 2 for as many more on the same store. The per-source optima are chosen on
-   all of it. This store is the common start of every method's run.
-2. **mixture** (§4.2.3: "find the optimal policies for each source independently ...
-   then compose a final policy that is a weighted mixture"): the one pair of learned
-   optima, mixed with weights (w, 1 − w) for every w. Its exact return is
-   w R(π₁) + (1 − w) R(π₂), so the curve is a straight line by construction.
-3. **joint** and **sum**: for each w a copy of the per-source store and a learning run
-   of more trials (``isreplay.learn.learn`` with
-   ``choose=PolicyChooser(..., method=M, weights=[w, 1 - w])``): ``--trials`` (20) for
-   joint, ``--sum-trials`` (40) for the weighted sum; the policy the loop settles on
-   (chosen on all trials) is judged.
+    isreplay learn isreplay/Cooperate-v0 --store S --policy-class tabular \\
+        --joint --weights w,1-w --trials 150 --seed K --out p.json          # joint
+    ... --method mixture --weights w,1-w --trials 150 ...                      # mixture
+    ... --method sum --weights w,1-w --trials 60 ...                           # sum
 
-Why the weighted sum gets more trials: it is cheap (≈ 3 s a run against 10–45 s for
-joint), and with 20 trials it has not settled near w = 0.25. On seed 0 at w = 0.3 the
-20-trial sum learner ended at exact (9.14, 23.56), between the right and the lower arm;
-on that store the lower arm (floored) is estimated at (16.95, 12.42) against its exact
-(19.96, 19.96), the right arm at (5.18, 24.07), so the estimated weighted sum prefers
-the mixed policy, and a search started from the lower arm itself climbs to the same
-point: the store held too few lower-arm trials (the search start was not the
-problem). With 40
-trials it ends at (19.94, 19.88) and the switch points hold on seeds 0, 1 and 2.
+* **joint** (§4.2, fig 4.1): the loop's phases, source 1 alone, then source 2 alone
+  (single-source greedy learning, 30 % of the trials each: 45 + 45 of 150), then the
+  joint climb from the α-mixture of the per-source optima for the rest (60).
+* **mixture** (§4.2.3: "find the optimal policies for each source independently ...
+  then compose a final policy that is a weighted mixture"): the same source phases,
+  then each trial runs the w-mixture of the per-source optima estimated on the store.
+  Its exact return is w R(π₁) + (1 − w) R(π₂), so it traces a straight line in w
+  where the learned optima agree across w.
+* **sum**: maximise w R₁ + (1 − w) R₂ (one objective, no phases), ``--sum-trials``.
 
-``--warmup 0`` runs every method (mixture included) as its own learning loop from an
-empty store for ``--trials`` (sum: ``--sum-trials``) trials instead. With such short from-scratch runs the
-importance weights are dominated by single trials (Σ w̃² ≈ 1): a per-source optimum
-is often the lower arm (the right arm was never seen paying 28), the α-mixture start
-is then already Pareto-optimal among mixtures, and joint maximisation cannot reach
-the cooperative arm; the per-source runs give it accurate starting optima.
-
-The floor is 0.02 by default: with floor ε the best lower-arm policy has exact returns
-(18.6, 18.6) at ε = 0.05 and (19.96, 19.96) at ε = 0.02, so "≥ 18 on both" needs the
-lower floor to be more than a hair's breadth from the ceiling.
+The source phases depend on the seed and the trial count only (not on the weights or
+the method), so the benchmark runs them once per seed (:func:`source_phase_store`) and
+continues a copy of that store for each weight and method: a separate ``isreplay
+learn`` run makes exactly those trials first (tests/test_learn_phases.py checks it),
+then resumes in its own phase (phase boundaries are trial counts of the store).
 
 Printed: the table of both sources' exact returns per weight per method, the claims of
-the thesis (§4.2.3) checked on it, timings. Saved: ``fig4_3_cooperate.png`` (three
-panels, both sources against w) and ``fig4_3_cooperate.json`` under ``--out``.
+the thesis (§4.2.3) checked on it, the per-seed pairs at w = 0.5, timings. Saved:
+``fig4_3_cooperate.png`` (three panels, both sources against w) and
+``fig4_3_cooperate.json`` under ``--out``.
 
 Claims checked (exact returns of the learned policies):
 
@@ -49,22 +38,15 @@ Claims checked (exact returns of the learned policies):
   (the exact switch points are 0.25 and 0.75, worlds.md);
 * the mixture of the individual optima traces a straight line in w;
 * joint maximisation at 0.5/0.5 reaches ≥ 18 on both sources and beats the 0.5/0.5
-  mixture on both.
+  mixture on both (issue 13's must-show: on at least 4 of seeds 0–4).
 
 The arm of a learned weighted-sum policy is the pure strategy its exact returns are
-nearest to (the learned points near a switch are mixed policies, e.g. (11.6, 22.6) at
-w = 0.3 on seed 2, classed as the lower arm).
+nearest to. With several ``--seeds`` the table and the claims are of the mean over
+seeds; the claims are also checked seed by seed (``claims_per_seed`` in the JSON).
 
-With several ``--seeds`` the table and the claims are of the mean over seeds; the claims
-are also checked seed by seed (printed, and ``claims_per_seed`` in the JSON).
-
-Cost: the per-source runs take 2–5 s per seed; a joint run (20 trials on a store of
-80) 3–45 s, a sum run (40 trials) 2–5 s; the default run (one seed) takes about
-2–3 minutes on two processes (seeds 0, 1, 2: 151, 174, 112 s).
-
-    python benchmarks/fig4_3_cooperate.py                    # the figure
-    python benchmarks/fig4_3_cooperate.py --methods joint --weights 0.5 --seeds 0 1 2
-    python benchmarks/fig4_3_cooperate.py --methods mixture sum --seeds 0 1 2   # ≈ 1.5 min
+    python benchmarks/fig4_3_cooperate.py --methods joint --weights 0.5 --seeds 0 1 2 3 4   # the must-show
+    python benchmarks/fig4_3_cooperate.py                    # the figure (every weight; long)
+    python benchmarks/fig4_3_cooperate.py --methods mixture sum --seeds 0 1 2
 """
 
 from __future__ import annotations
@@ -77,6 +59,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUME
 import argparse
 import json
 import math
+import shutil
 import sys
 import tempfile
 import time
@@ -89,94 +72,86 @@ import numpy as np
 
 ENV_ID = "isreplay/Cooperate-v0"
 METHODS = ("joint", "mixture", "sum")
+#: The methods whose runs learn in phases (source 1, source 2, then their own).
+PHASED = ("joint", "mixture")
 DEFAULT_OUT = Path(__file__).resolve().parent / "out"
 MAX_WORKERS = 2
 #: The exact returns of the three pure strategies (worlds.md check figures).
 ARMS = {"right": (0.0, 28.0), "lower": (21.0, 21.0), "left": (28.0, 0.0)}
-#: Default budgets: trials of each per-source run, of each joint run, of each weighted-sum run.
-WARMUP, TRIALS, SUM_TRIALS = 40, 20, 40
+#: Default budgets: trials of each joint and mixture run (its source phases included),
+#: of each weighted-sum run.
+TRIALS, SUM_TRIALS = 150, 60
 
 
 @dataclass(frozen=True)
 class Job:
+    """One ``isreplay learn`` run: ``method`` with weights (w, 1 − w), ``trials`` in all."""
+
     method: str
     weight: float
-    trials: int  # trials this method's own learning loop adds after the warm-up
+    trials: int
     seed: int
-    floor: float
-    init: str = "uniform"  # "uniform" | "random"
-    warmup: str | None = None  # a store holding the per-source learning runs, copied as the start
+    floor: float | None = None  # --floor (None: the CLI's default)
+    phase_trials: int | None = None  # --phase-trials (None: the CLI's default)
+    start: str | None = None  # a store of this run's source phases (same seed, trials, phases): continued
 
 
-def _tools():
-    from isreplay.api import PolicyChooser, policy_template, store_info_for_env
+def learn_args(job: Job) -> dict:
+    """The keyword arguments of ``learn_in_env`` that the CLI passes for this run."""
+    return dict(method=job.method, weights=[job.weight, 1.0 - job.weight], seed=job.seed, floor=job.floor,
+                phase_trials=job.phase_trials if job.method in PHASED else None)
+
+
+def source_phase_store(path: Path, trials: int, seed: int, floor: float | None = None,
+                       phase_trials: int | None = None) -> dict:
+    """The source phases of a ``trials``-trial joint or mixture run (they depend on the
+    seed and the trial count only), as ``learn_in_env`` runs them, in ``path``."""
+    from isreplay.api import learn_in_env
     from isreplay.exact import exact_returns
-    from isreplay.learn import learn
-    from isreplay.store import Store
+    from isreplay.learn import source_phase_trials
     from isreplay.worlds import finite_model, make_env
 
-    return PolicyChooser, policy_template, store_info_for_env, exact_returns, learn, Store, finite_model, make_env
-
-
-def per_source_runs(path: Path, per_source: int, seed: int, floor: float, init: str = "uniform") -> dict:
-    """Step 1 of the mixture and joint methods, as a learning run: single-source greedy
-    learning of source 1 for ``per_source`` trials, then of source 2 for as many more on
-    the same store (each source's search sees every trial so far). The store is the
-    common start of every method's run; the per-source optima are chosen on all of it."""
-    PolicyChooser, policy_template, store_info_for_env, exact_returns, learn, Store, finite_model, make_env = _tools()
     warnings.simplefilter("ignore")
     t0 = time.perf_counter()
-    env = make_env(ENV_ID, None)
-    model = finite_model(env)
-    store = Store.create(path, store_info_for_env(env, ENV_ID, None, None))
-    template, sampler = policy_template("tabular", store.info)
-    init_pol = sampler(np.random.default_rng(seed)) if init == "random" else None
-    for i, name in enumerate(store.info.sources):
-        choose = PolicyChooser(store.info, template, maximize=name, floor=floor)
-        learn(env, store, template, per_source * (i + 1), source=i, seed=seed + 7919 * i, init=init_pol,
-              choose=choose, floor=floor, random_policy=sampler, flat_sources=[i])
-    data = store.load()
-    optima = [PolicyChooser(store.info, template, maximize=name, floor=floor)(data)[0] for name in store.info.sources]
-    return {"store": str(path), "optima": [o.to_spec() for o in optima],
-            "optima_exact": [[float(v) for v in exact_returns(model, o)] for o in optima],
+    per = phase_trials or source_phase_trials(trials, 2)
+    res, _ = learn_in_env(ENV_ID, path, "tabular", min(trials, 2 * per), method="joint", weights=[0.5, 0.5],
+                          seed=seed, floor=floor, phase_trials=per)
+    model = finite_model(make_env(ENV_ID, None))
+    optima = [it.policy for it in res.iterations if it.trial_number in (per, 2 * per)]
+    return {"store": str(path), "per_source": per, "n_trials": res.n_trials,
+            "phases": [it.phase for it in res.iterations],
+            "last_source_policies_exact": [[float(v) for v in exact_returns(model, p)] for p in optima],
             "seconds": time.perf_counter() - t0}
 
 
 def run_job(job: Job) -> dict:
-    """One learning run; the exact returns of the final choice and of every used policy."""
-    import shutil
+    """One learning run (``isreplay learn``); the exact returns of the policy it writes."""
+    from isreplay.api import learn_in_env
+    from isreplay.exact import exact_returns
+    from isreplay.policies import load_policy
+    from isreplay.worlds import finite_model, make_env
 
-    PolicyChooser, policy_template, store_info_for_env, exact_returns, learn, Store, finite_model, make_env = _tools()
     warnings.simplefilter("ignore")
     t0 = time.perf_counter()
-    env = make_env(ENV_ID, None)
-    model = finite_model(env)
+    model = finite_model(make_env(ENV_ID, None))
     stamps: list[float] = []
     with tempfile.TemporaryDirectory(prefix="isreplay-fig43-") as tmp:
-        if job.warmup:
-            shutil.copytree(job.warmup, Path(tmp) / "store")
-            store = Store.open(Path(tmp) / "store")
-        else:
-            store = Store.create(Path(tmp) / "store", store_info_for_env(env, ENV_ID, None, None))
-        start = store.load().n_trials
-        template, sampler = policy_template("tabular", store.info)
-        choose = PolicyChooser(store.info, template, method=job.method, weights=[job.weight, 1.0 - job.weight],
-                              floor=job.floor)
-        init = sampler(np.random.default_rng(job.seed)) if job.init == "random" else None
-        res = learn(env, store, template, start + job.trials, seed=job.seed, init=init, choose=choose,
-                    floor=job.floor, random_policy=sampler, flat_sources=choose.driving_sources,
-                    progress=lambda it: stamps.append(time.perf_counter()))
-        # the policy the loop settles on: chosen on all the trials (learn's final best is
-        # the choice made for the last trial, on n - 1 trials)
-        final = choose(store.load())[0]
+        store, out = Path(tmp) / "store", Path(tmp) / "p.json"
+        if job.start:
+            shutil.copytree(job.start, store)
+        res, _ = learn_in_env(ENV_ID, store, "tabular", job.trials, out=out,
+                              progress=lambda it: stamps.append(time.perf_counter()), **learn_args(job))
+        final = load_policy(out)
     exact = [float(v) for v in exact_returns(model, final)]
-    used = [[float(v) for v in exact_returns(model, it.policy)] for it in res.iterations]
     dt = np.diff([t0] + stamps)
+    spans = {}
+    for it in res.iterations:
+        spans[it.phase] = spans.get(it.phase, 0) + 1
     return {
         "job": asdict(job),
         "exact": exact,
-        "used_exact": used,
         "estimate": res.best_estimate,
+        "new_trials_by_phase": spans,
         "seconds": time.perf_counter() - t0,
         "sec_per_trial_last10": float(dt[-10:].mean()) if len(dt) else math.nan,
         "final_policy": final.to_spec(),
@@ -186,13 +161,13 @@ def run_job(job: Job) -> dict:
 def run_jobs(jobs: list[Job], workers: int, verbose: bool = True) -> list[dict]:
     workers = max(1, min(workers, MAX_WORKERS, len(jobs)))
     cost = {"joint": 5.0, "mixture": 1.0, "sum": 0.3}
-    order = sorted(range(len(jobs)), key=lambda i: -cost.get(jobs[i].method, 1) * jobs[i].trials ** 2)
+    order = sorted(range(len(jobs)), key=lambda i: -cost.get(jobs[i].method, 1) * jobs[i].trials)
     out: list[dict | None] = [None] * len(jobs)
 
     def note(r: dict) -> None:
         if verbose:
             j = r["job"]
-            print(f"  {j['method']:7s} w={j['weight']:.2f} seed={j['seed']} floor={j['floor']} init={j['init']}: "
+            print(f"  {j['method']:7s} w={j['weight']:.2f} seed={j['seed']} trials={j['trials']}: "
                   f"exact ({r['exact'][0]:.2f}, {r['exact'][1]:.2f})  {r['seconds']:.1f} s", file=sys.stderr, flush=True)
 
     if workers == 1:
@@ -262,6 +237,18 @@ def check_claims(weights: np.ndarray, table: dict[str, np.ndarray], line_tol: fl
     return claims
 
 
+def mixture_rows(weights: np.ndarray, optima: list[dict]) -> np.ndarray:
+    """Exact returns of the w-mixture of one pair of policies (specs), per weight: the
+    weighted average of theirs, a straight line in w."""
+    from isreplay.exact import exact_returns
+    from isreplay.policies import MixturePolicy, policy_from_spec
+    from isreplay.worlds import finite_model, make_env
+
+    model = finite_model(make_env(ENV_ID, None))
+    comps = [policy_from_spec(o) for o in optima]
+    return np.array([exact_returns(model, MixturePolicy(comps, [w, 1.0 - w])) for w in weights])
+
+
 # --------------------------------------------------------------------------- output
 def plot(weights: np.ndarray, table: dict[str, np.ndarray], path: Path, title: str) -> Path:
     import matplotlib
@@ -292,90 +279,73 @@ def plot(weights: np.ndarray, table: dict[str, np.ndarray], path: Path, title: s
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--warmup", type=int, default=WARMUP,
-                   help="trials of each per-source learning run (step 1 of the mixture and joint methods), the "
-                        f"common start of every method; 0 = every method learns from an empty store (default {WARMUP})")
     p.add_argument("--trials", type=int, default=TRIALS,
-                   help=f"trials each joint learning run adds after the warm-up (default {TRIALS})")
+                   help=f"--trials of each joint and mixture run, source phases included (default {TRIALS})")
     p.add_argument("--sum-trials", type=int, default=SUM_TRIALS,
-                   help=f"trials each weighted-sum learning run adds after the warm-up (default {SUM_TRIALS})")
-    p.add_argument("--floor", type=float, default=0.02, help="probability floor of the searches (default 0.02)")
-    p.add_argument("--init", choices=("uniform", "random"), default="uniform",
-                   help="first policy: the uniform table or a random one seeded by --seeds (default uniform)")
+                   help=f"--trials of each weighted-sum run (default {SUM_TRIALS})")
+    p.add_argument("--phase-trials", type=int, default=None,
+                   help="--phase-trials of the joint and mixture runs (default: the CLI's, 30%% of --trials each)")
+    p.add_argument("--floor", type=float, default=None, help="--floor of every run (default: the CLI's)")
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     p.add_argument("--weights", nargs="+", type=float, default=[round(0.1 * i, 1) for i in range(11)],
                    help="source-1 weights (default 0, 0.1, …, 1)")
     p.add_argument("--seeds", nargs="+", type=int, default=[0],
                    help="one run per seed; the table shows the mean exact return over seeds (default 0)")
+    p.add_argument("--no-shared-phases", action="store_true",
+                   help="run every joint and mixture run from an empty store (default: each seed's source phases "
+                        "once, continued for every weight and method; the same trials)")
     p.add_argument("--workers", type=int, default=MAX_WORKERS, help=f"processes (at most {MAX_WORKERS})")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="folder for the PNG and JSON")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     return p.parse_args(argv)
 
 
-def mixture_rows(weights: np.ndarray, optima: list[dict]) -> np.ndarray:
-    """Exact returns of the w-mixture of one learned pair of per-source optima, per weight
-    (thesis §4.2.3: "find the optimal policies for each source independently ... then
-    compose a final policy that is a weighted mixture"). A mixture's exact return is
-    the weighted average of its components', so the curve is a straight line in w."""
-    from isreplay.exact import exact_returns
-    from isreplay.policies import MixturePolicy, policy_from_spec
-    from isreplay.worlds import finite_model, make_env
-
-    model = finite_model(make_env(ENV_ID, None))
-    comps = [policy_from_spec(o) for o in optima]
-    return np.array([exact_returns(model, MixturePolicy(comps, [w, 1.0 - w])) for w in weights])
-
-
 def main(argv=None) -> dict:
     a = parse_args(argv)
     weights = np.asarray(a.weights, float)
     t0 = time.perf_counter()
-    tmp = tempfile.TemporaryDirectory(prefix="isreplay-fig43-warmup-")
-    warm = {}
-    if a.warmup > 0:
+    tmp = tempfile.TemporaryDirectory(prefix="isreplay-fig43-phases-")
+    shared = {}
+    if any(m in PHASED for m in a.methods) and not a.no_shared_phases:
         for s in a.seeds:
-            warm[s] = per_source_runs(Path(tmp.name) / f"seed{s}", a.warmup, s, a.floor, a.init)
-            print(f"  per-source runs seed={s}: optima exact {np.round(warm[s]['optima_exact'], 2).tolist()} "
-                  f"{warm[s]['seconds']:.1f} s", file=sys.stderr, flush=True)
-    learned = [m for m in a.methods if not (m == "mixture" and warm)]
-    own = {"sum": a.sum_trials}  # each method's own trials after the per-source runs
-    jobs = [Job(m, float(w), own.get(m, a.trials) + (0 if warm else 2 * a.warmup), s, a.floor, a.init,
-                warm[s]["store"] if warm else None)
-            for m in learned for w in weights for s in a.seeds]
+            shared[s] = source_phase_store(Path(tmp.name) / f"seed{s}", a.trials, s, a.floor, a.phase_trials)
+            print(f"  source phases seed={s}: {shared[s]['n_trials']} trials ({shared[s]['per_source']} per source) "
+                  f"{shared[s]['seconds']:.1f} s", file=sys.stderr, flush=True)
+    jobs = [Job(m, float(w), a.sum_trials if m == "sum" else a.trials, s, a.floor,
+                a.phase_trials if m in PHASED else None,
+                shared[s]["store"] if m in PHASED and s in shared else None)
+            for m in a.methods for w in weights for s in a.seeds]
     results = run_jobs(jobs, a.workers)
     tmp.cleanup()
     wall = time.perf_counter() - t0
-    per = {(r["job"]["method"], r["job"]["weight"]): [] for r in results}
+    per = {}
     for r in results:
-        per[(r["job"]["method"], r["job"]["weight"])].append(r["exact"])
-    table = {m: np.array([np.mean(per[(m, float(w))], axis=0) for w in weights]) for m in learned}
-    if "mixture" in a.methods and warm:
-        table["mixture"] = np.mean([mixture_rows(weights, warm[s]["optima"]) for s in a.seeds], axis=0)
-    table = {m: table[m] for m in a.methods}
+        per.setdefault((r["job"]["method"], r["job"]["weight"]), []).append(r["exact"])
+    table = {m: np.array([np.mean(per[(m, float(w))], axis=0) for w in weights]) for m in a.methods}
     claims = check_claims(weights, table)
     per_seed = {}
     if len(a.seeds) > 1:
         for s in a.seeds:
             t = {m: np.array([next(r["exact"] for r in results if r["job"]["seed"] == s
                                    and r["job"]["method"] == m and r["job"]["weight"] == float(w)) for w in weights])
-                 for m in learned}
-            if "mixture" in a.methods and warm:
-                t["mixture"] = mixture_rows(weights, warm[s]["optima"])
+                 for m in a.methods}
             per_seed[s] = check_claims(weights, t)
-    secs = {m: [r["seconds"] for r in results if r["job"]["method"] == m] for m in learned}
-    per_trial = {m: [r["sec_per_trial_last10"] for r in results if r["job"]["method"] == m] for m in learned}
-    title = (f"Cooperate world (thesis fig 4.3): exact returns of learned policies; per-source runs "
-             f"{a.warmup} trials each, then {a.trials} trials per joint run, {a.sum_trials} per sum run; "
-             f"floor {a.floor}, seeds {a.seeds}")
+    half = {s: {m: next((r["exact"] for r in results if r["job"]["seed"] == s and r["job"]["method"] == m
+                         and math.isclose(r["job"]["weight"], 0.5)), None) for m in a.methods} for s in a.seeds}
+    secs = {m: [r["seconds"] for r in results if r["job"]["method"] == m] for m in a.methods}
+    per_trial = {m: [r["sec_per_trial_last10"] for r in results if r["job"]["method"] == m] for m in a.methods}
+    title = (f"Cooperate world (thesis fig 4.3): exact returns of `isreplay learn` policies from an empty store; "
+             f"{a.trials} trials per joint/mixture run, {a.sum_trials} per sum run; seeds {a.seeds}")
     png = plot(weights, table, a.out / "fig4_3_cooperate.png", title)
     summary = {
-        "warmup": {str(k): {kk: vv for kk, vv in v.items() if kk != "store"} for k, v in warm.items()},
-        "settings": {"warmup": a.warmup, "trials": a.trials, "sum_trials": a.sum_trials, "floor": a.floor, "init": a.init, "seeds": a.seeds, "weights": weights.tolist(),
-                     "methods": a.methods, "workers": a.workers},
+        "source_phases": {str(k): {kk: vv for kk, vv in v.items() if kk != "store"} for k, v in shared.items()},
+        "settings": {"trials": a.trials, "sum_trials": a.sum_trials, "phase_trials": a.phase_trials, "floor": a.floor,
+                     "seeds": a.seeds, "weights": weights.tolist(), "methods": a.methods, "workers": a.workers,
+                     "shared_phases": not a.no_shared_phases},
         "table": {m: {f"{w:g}": table[m][i].tolist() for i, w in enumerate(weights)} for m in a.methods},
         "claims": claims,
         "claims_per_seed": {str(k): v for k, v in per_seed.items()},
+        "at_half_per_seed": {str(k): v for k, v in half.items()},
         "seconds": {"wall": wall, **{m: {"per_run_mean": float(np.mean(s)), "per_trial_last10_mean": float(np.mean(per_trial[m]))}
                                      for m, s in secs.items()}},
         "runs": results,
@@ -406,12 +376,19 @@ def main(argv=None) -> dict:
                   + (f" vs mixture {np.round(c['mixture'], 2).tolist()}" if "mixture" in c else ""))
     for s_, cs in per_seed.items():
         print(f"seed {s_}: " + ", ".join(f"{n} {'HOLDS' if c['holds'] else 'FAILS'}" for n, c in cs.items()))
+    if any(v for h in half.values() for v in h.values()):
+        print("at w = 0.5, exact (source 1, source 2) per seed:")
+        for s_, h in half.items():
+            print(f"   seed {s_}: " + ", ".join(f"{m} ({v[0]:.2f}, {v[1]:.2f})" for m, v in h.items() if v is not None))
+        if "joint" in a.methods:
+            ok = sum(1 for h in half.values() if h.get("joint") is not None and min(h["joint"]) >= 18)
+            print(f"   joint >= 18 on both sources: {ok} of {len(half)} seeds")
     print()
-    for s_, w_ in warm.items():
-        print(f"time per-source runs (seed {s_}): {w_['seconds']:.1f} s for 2 x {a.warmup} trials")
-    for m in learned:
+    for s_, w_ in shared.items():
+        print(f"time source phases (seed {s_}): {w_['seconds']:.1f} s for {w_['n_trials']} trials")
+    for m in a.methods:
         print(f"time {m}: {np.mean(secs[m]):.1f} s per run, {np.mean(per_trial[m]):.2f} s per trial (last 10)")
-    print(f"wall {wall:.1f} s on {min(a.workers, MAX_WORKERS)} processes; plot {png}")
+    print(f"run time (wall) {wall:.1f} s on {min(a.workers, MAX_WORKERS)} processes; plot {png}")
     return summary
 
 

@@ -115,6 +115,12 @@ def store_info_for_env(env, env_id: str | None, env_kwargs: dict | None, externa
     )
 
 
+def _store_grid(info: StoreInfo) -> str:
+    """How a store read an integer-grid observation (``make_env``'s ``grid``): one
+    discrete index, or the world's own box coordinates."""
+    return "discrete" if info.observation_space.discrete else "box"
+
+
 def _check_fits(policy: Policy, env) -> None:
     info = store_info_for_env(env, None, None, None)
     obs = info.observation_space
@@ -130,8 +136,12 @@ def simulate_to_store(
     env_kwargs: dict | None = None,
     external_memory: int | None = None,
     progress: Callable[[int], None] | None = None,
+    grid: str = "discrete",
 ) -> dict:
     """Run ``policy`` for ``n_trials`` in a world and append the trials to ``store``.
+
+    ``grid``: how an integer-grid observation is read (``make_env``): ``discrete`` (one
+    row-major index, the shape in store.json) or ``box`` (the world's coordinates).
 
     The store is created when missing; otherwise its world and spaces must match.
     Trials are appended in atomic files of :data:`TRIALS_PER_FILE`. Ctrl-C appends the
@@ -142,7 +152,7 @@ def simulate_to_store(
     from isreplay.worlds import make_env
 
     check_seed(seed, n_trials)
-    env = make_env(env_id, env_kwargs, external_memory=external_memory)
+    env = make_env(env_id, env_kwargs, external_memory=external_memory, grid=grid)
     pol = _policy_arg(policy, getattr(env.unwrapped, "default_features", None))
     _check_fits(pol, env)
     s = Store.create(store, store_info_for_env(env, env_id, env_kwargs, external_memory))
@@ -188,9 +198,11 @@ def simulate_to_store(
 
 
 def estimate_from_store(
-    store: str | Path, target: Policy | str | Path, normalized: bool = True
+    store: str | Path, target: Policy | str | Path, normalized: bool = True, per_decision: bool = False,
+    ci: float | None = None, ci_method: str = "bootstrap", return_range: Sequence[float] | None = None,
 ) -> Estimate:
-    """Estimate a target's return from every trial in ``store`` (thesis eqs. 2.1/2.2)."""
+    """Estimate a target's return from every trial in ``store`` (thesis eqs. 2.1/2.2; with
+    ``per_decision``, their per-decision forms, :mod:`isreplay.per_decision`)."""
     s = Store.open(store)
     pol = _policy_arg(target, s.info.default_features)
     obs = s.info.observation_space
@@ -202,12 +214,67 @@ def estimate_from_store(
     if data.n_trials == 0:
         raise StoreError(f"{store}: the store holds no trials")
     fresh = data._log_density is None
-    result = MixtureEstimator(normalized=normalized).estimate(pol, data)
-    if fresh:
+    if per_decision:
+        from isreplay.per_decision import PerDecisionEstimator
+
+        result = PerDecisionEstimator(normalized=normalized).estimate(pol, data)
+    else:
+        result = MixtureEstimator(normalized=normalized).estimate(pol, data)
+    if fresh and data._log_density is not None:
         s.save_cache(data)
     if s.cache_notes:
         result = dataclasses.replace(result, remarks=tuple(s.cache_notes) + result.remarks)
+    if ci is not None:  # an interval per source (isreplay.intervals); per-decision forms have none yet
+        if per_decision:
+            raise IsReplayError("--ci applies to the normalized and unnormalized estimators (eqs. 2.1/2.2)")
+        result = with_interval(s, pol, data, result, ci, ci_method, return_range, normalized)
     return result
+
+
+def default_return_range(s: Store, data: ReplayData) -> tuple[np.ndarray, str | None]:
+    """``([S, 2] ranges, note)``: every source's return range, for the interval methods
+    that need one. From the world, when the store names it and the world declares a
+    ``reward_space`` and a horizon: [min(0, low·T), max(0, high·T)] per source (no note);
+    else the stored returns' min and max, with a note saying so (an assumption: a
+    return outside them would void the bound)."""
+    from isreplay.worlds import _reward_space, make_env
+
+    if s.info.world_id:
+        try:
+            env = make_env(s.info.world_id, s.info.world_kwargs, external_memory=s.info.external_memory, grid=_store_grid(s.info))
+            space = _reward_space(env)
+            horizon = getattr(env.unwrapped, "horizon", None) or getattr(env.spec, "max_episode_steps", None)
+            if space is not None and horizon:
+                low = np.broadcast_to(np.asarray(space.low, float), (len(s.info.sources),))
+                high = np.broadcast_to(np.asarray(space.high, float), (len(s.info.sources),))
+                r = np.stack([np.minimum(0.0, low * horizon), np.maximum(0.0, high * horizon)], axis=1)
+                if np.isfinite(r).all() and (r[:, 0] < r[:, 1]).all():
+                    return r, None
+        except IsReplayError:
+            pass
+    ret = data.batch.returns
+    lo, hi = ret.min(axis=0), ret.max(axis=0)
+    hi = np.where(hi > lo, hi, lo + 1.0)
+    return np.stack([lo, hi], axis=1), (
+        "return range taken from the stored returns (" + ", ".join(
+            f"{k} [{a:g}, {b:g}]" for k, a, b in zip(s.info.sources, lo, hi)) + "): the world does not declare "
+        "its reward_space and horizon; the bound assumes no return falls outside it (set --return-range)")
+
+
+def with_interval(s: Store, pol: Policy, data: ReplayData, result: Estimate, level: float, method: str,
+                  return_range: Sequence[float] | None, normalized: bool) -> Estimate:
+    """``result`` as an :class:`~isreplay.intervals.IntervalEstimate` with its ``level`` interval."""
+    from isreplay.intervals import IntervalEstimate, confidence_intervals
+
+    note = None
+    if return_range is None:
+        return_range, note = default_return_range(s, data)
+        if method not in ("hcope", "bernstein"):
+            note = None  # only the bounds use the range
+    iv = confidence_intervals(pol, data, level=level, method=method, normalized=normalized,
+                              return_range=return_range, estimate=result)
+    fields = {f.name: getattr(result, f.name) for f in dataclasses.fields(Estimate)}
+    return IntervalEstimate(**fields, interval=iv, range_note=note)
 
 
 def store_summary(store: str | Path) -> dict:
@@ -247,7 +314,8 @@ def store_summary(store: str | Path) -> dict:
 
 
 def exact_for_env(
-    env_id: str, policy: Policy | str | Path, env_kwargs: dict | None = None, external_memory: int | None = None
+    env_id: str, policy: Policy | str | Path, env_kwargs: dict | None = None, external_memory: int | None = None,
+    grid: str = "discrete",
 ) -> dict:
     """Exact expected return per source of a policy on a finite world (Markov chain), or on
     a world with its own exact evaluator (``env.unwrapped.exact_returns``: the robot's
@@ -255,7 +323,7 @@ def exact_for_env(
     from isreplay.exact import exact_returns
     from isreplay.worlds import finite_model, make_env, reward_sources
 
-    env = make_env(env_id, env_kwargs, external_memory=external_memory)
+    env = make_env(env_id, env_kwargs, external_memory=external_memory, grid=grid)
     pol = _policy_arg(policy, getattr(env.unwrapped, "default_features", None))
     _check_fits(pol, env)
     own = getattr(env.unwrapped, "exact_returns", None)  # e.g. the robot's lattice enumeration
@@ -340,8 +408,16 @@ def optimize_store(
     beta: Sequence[float] | None = None,
     out: str | Path | None = None,
     search_tol: float | None = None,
+    confidence: float | None = None,
+    ci_method: str = "hcope",
+    return_range: Sequence[float] | None = None,
+    seed: int | None = 0,
 ):
     """Search on the estimate from every trial in ``store``.
+
+    With ``confidence`` and ``constraints``, the safety test (:func:`safety_tested_optimum`):
+    a :class:`~isreplay.intervals.SafetyResult`, whose ``policy`` is ``None`` (and no
+    ``out`` is written) unless every constraint's bound on the held-out trials meets it.
 
     One source: greedy search (thesis §2.6, §3.3); with ``constraints`` (``'SOURCE>=V'``)
     bounded maximisation (§4.3); ``method`` ``joint``/``sum``/``mixture`` with ``weights``
@@ -360,6 +436,11 @@ def optimize_store(
     choose = PolicyChooser(s.info, template, maximize=maximize, theta=theta, normalized=normalized,
                           floor=DEFAULT_FLOOR if floor is None else floor, constraints=constraints,
                           method=method, weights=weights, beta=beta, search_tol=search_tol)
+    if confidence is not None:
+        tested = safety_tested_optimum(s, data, choose, confidence, ci_method, return_range, normalized, seed)
+        if out is not None and tested.policy is not None:
+            _save_out(tested.policy, out)
+        return tested
     result = choose.run(data)
     if data._log_density is not None:
         s.save_cache(data)
@@ -368,11 +449,82 @@ def optimize_store(
     return result
 
 
+def safety_tested_optimum(s: Store, data: ReplayData, choose: "PolicyChooser", confidence: float, ci_method: str,
+                          return_range: Sequence[float] | None, normalized: bool, seed: int | None):
+    """The Seldonian pattern (Thomas et al., Science 2019) on mixture importance sampling:
+    split the trials (:func:`~isreplay.intervals.split_for_safety`) and choose a candidate
+    on one part: the best of the searches under the variance controls of
+    :data:`SAFETY_THETAS` (thesis §3.3, Σw̃² ≤ θ; far-reaching optima rest on a few
+    trials and cannot pass) whose bounds on that part already meet every constraint, else
+    the one nearest to meeting them. Accept it only if, on the held-out part, the lower
+    bound of every ``>=`` constraint's source (the upper bound of a ``<=`` one) at
+    ``confidence`` meets the constraint."""
+    import copy
+
+    from isreplay.intervals import SafetyResult, check_level, safety_test, split_for_safety, subset_data
+
+    check_level(confidence)
+    if not choose.bounds:
+        raise PolicyError("--confidence needs at least one --constraint to test")
+    notes = []
+    if return_range is None and ci_method in ("hcope", "bernstein"):
+        return_range, note = default_return_range(s, data)
+        if note:
+            notes.append(note)
+    cand_idx, safe_idx = split_for_safety(data.n_trials, np.random.default_rng(seed))
+    cand, safe = subset_data(data, cand_idx), subset_data(data, safe_idx)
+
+    def test(result, part):
+        return safety_test(result.policy, part, choose.bounds, s.info.sources, confidence, method=ci_method,
+                           return_range=return_range, normalized=normalized, seed=seed)
+
+    def objective(result) -> float:
+        srcs = result.estimate.sources
+        if choose.method == "single":
+            return srcs[s.info.sources[choose.source]].value
+        w = np.asarray(choose.weights, float)
+        return float(sum(wi * srcs[n].value for wi, n in zip(w / w.sum(), s.info.sources)))
+
+    best = None
+    for theta in SAFETY_THETAS:
+        if theta is not None and theta * len(cand_idx) < 2.0:
+            continue  # Σw̃² ≥ 1/n always: no room to search
+        c = copy.copy(choose)
+        if theta is not None:
+            c.theta = theta if choose.theta is None else min(theta, choose.theta)
+        r = c.run(cand)
+        tests, _ = test(r, cand)
+        margin = min(b.margin(t["bound"]) if np.isfinite(t["bound"]) else -np.inf for b, t in zip(choose.bounds, tests))
+        passes = all(t["met"] for t in tests)
+        key = (passes, objective(r) if passes else margin)
+        if best is None or key > best[0]:
+            best = (key, r)
+    tests, more = test(best[1], safe)
+    return SafetyResult(best[1], tests, confidence, ci_method, len(cand_idx), len(safe_idx), tuple(notes) + more)
+
+
+#: variance controls Σw̃² ≤ θ (thesis §3.3) tried for the safety test's candidate (None: the search as asked)
+SAFETY_THETAS = (None, 0.1, 0.03, 0.01)
+
+
 class PolicyChooser:
-    """The next-policy rule of ``optimize`` and ``learn``: one source, bounded, or several."""
+    """The next-policy rule of ``optimize`` and ``learn``: one source, bounded, or several.
+
+    Bounded maximisation in the loop (thesis §4.3.1), with a ``sampler`` of random
+    policies: while no stored policy meets the constraints, the first unmet one is
+    pushed (its source maximised, or minimised for ``<=``, subject to the earlier ones);
+    then the maximised source is maximised subject to them all. Each trial is labelled
+    with its phase (:meth:`phase_label`: ``push SOURCE``, else the loop's phase name).
+    While every stored return of the source being pushed or maximised is the same, its
+    estimate gives no direction, so a random policy from ``sampler`` is run instead
+    (``seed`` makes it reproducible; trial k draws from the seed S · 1000003 + k),
+    but only on a store of fewer than ``explore_below`` trials (set by
+    :func:`isreplay.learn.learn_phased`), never for the final choice.
+    """
 
     def __init__(self, info: StoreInfo, template: Policy, *, maximize=None, theta=None, normalized=True,
-                 floor=None, constraints=(), method=None, weights=None, beta=None, search_tol=None):
+                 floor=None, constraints=(), method=None, weights=None, beta=None, search_tol=None,
+                 sampler=None, seed=None):
         from isreplay.multi import Bound
         from isreplay.policies import DEFAULT_FLOOR
         from isreplay.search import SEARCH_FTOL
@@ -404,6 +556,9 @@ class PolicyChooser:
         self.sources = info.sources
         if search_tol is not None and not self.simple:
             raise PolicyError("--search-tol applies to one-source search (no --constraint, --method or --weights)")
+        self.sampler, self.seed = sampler, seed
+        self.explore_below: int | None = None
+        self._labels: dict[int, str | None] = {}
 
     @property
     def driving_sources(self) -> list[int]:
@@ -427,11 +582,64 @@ class PolicyChooser:
                              beta=self.beta, bounds=self.bounds, normalized=self.normalized, theta_max=self.theta,
                              floor=self.floor)
 
+    @property
+    def explores(self) -> bool:
+        """True where the chooser explores flat estimates itself (bounded one-source or
+        weighted-sum search with a sampler), so the loop's own flat rule must stay off."""
+        return self.sampler is not None and bool(self.bounds) and self.method in ("single", "sum")
+
+    def phase_label(self, n: int) -> str | None:
+        """The phase of the trial chosen on a store of ``n`` trials: ``push SOURCE`` while
+        §4.3.1 pushes that source's constraint (from an empty store, the first one);
+        ``None`` otherwise (the loop's phase name applies)."""
+        if n == 0:
+            return f"push {self.bounds[0].source}" if self.bounds else None
+        return self._labels.get(n)
+
+    def _driver(self, pushing: int | None) -> list[int]:
+        if pushing is not None:
+            return [self.sources.index(self.bounds[pushing].source)]
+        return self.driving_sources
+
+    def _explore(self, data: ReplayData):
+        """A random policy where the source that drives this choice is flat, else ``None``."""
+        from isreplay.learn import SEED_STRIDE
+        from isreplay.multi import feasibility_phase
+
+        n = data.n_trials
+        if not self.explores or n == 0 or (self.explore_below is not None and n >= self.explore_below):
+            return None
+        r = data.batch.returns
+        flat = [bool(np.all(r[:, k] == r[0, k])) for k in range(r.shape[1])]
+        candidates = set(self.driving_sources) | {self.sources.index(b.source) for b in self.bounds}
+        if not any(flat[k] for k in candidates):
+            return None
+        pushing = feasibility_phase(data, self.template, self.bounds, self.normalized, self.theta)
+        if not all(flat[k] for k in self._driver(pushing)):
+            return None
+        self._labels[n] = None if pushing is None else f"push {self.bounds[pushing].source}"
+        seed = None if self.seed is None else self.seed * SEED_STRIDE + n
+        return self.sampler(np.random.default_rng(seed))
+
     def __call__(self, data: ReplayData):
         """For :func:`isreplay.learn.learn`: ``(policy, estimate, Σw̃², converged)``."""
-        r = self.run(data)
+        import warnings
+
+        from isreplay.search import ConvergenceWarning
+
+        explore = self._explore(data)
+        if explore is not None:
+            return explore, None, None, None
+        with warnings.catch_warnings():  # in the loop, as for one source: the trial runs what was found
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            r = self.run(data)
+        pushing = getattr(r, "details", {}).get("pushing")
+        pushed = next((b for b in self.bounds if str(b) == pushing), None)
+        self._labels[data.n_trials] = None if pushed is None else f"push {pushed.source}"
         srcs = r.estimate.sources
-        if self.method == "single":
+        if pushed is not None:  # the estimate of what the search maximised: the pushed source
+            est = srcs[pushed.source].value
+        elif self.method == "single":
             est = srcs[self.sources[self.source]].value
         else:
             w = np.asarray(self.weights, float)
@@ -485,15 +693,31 @@ def learn_in_env(
     reinforce_options: dict | None = None,
     stall_window: int | None = None,
     search_tol: float | None = None,
+    phase_trials: int | None = None,
 ):
     """The live loop: optimise on the store, run one trial, append, repeat (``isreplay learn``).
+
+    Several sources (``method`` joint or mixture, thesis §4.2) learn in phases
+    (:func:`isreplay.learn.learn_phased`): each source alone first, by single-source
+    greedy learning, for ``phase_trials`` trials each (default
+    :func:`isreplay.learn.source_phase_trials`: 30 % of ``n_trials`` each of two
+    sources, at least 10), then the joint climb from the α-mixture of their optima for
+    the rest. Phase boundaries are trial counts of the store (source i ends when it
+    holds (i + 1) · ``phase_trials``), so a rerun with the same options continues in
+    the right phase; their ``floor`` defaults to :data:`isreplay.learn.JOINT_FLOOR`
+    (0.02): the climb sees a compromise only in trials that stray from the optima. Bounded maximisation (``constraints``, §4.3.1) pushes the first
+    unmet constraint while no stored policy meets them all (phase ``push SOURCE``),
+    then maximises subject to them (phase ``bounded``). Each trial's phase is
+    :attr:`isreplay.learn.Iteration.phase`. ``--out`` gets the last phase's choice on the
+    final store.
 
     ``stall_window``: see :func:`isreplay.learn.learn` (default
     :data:`isreplay.learn.STALL_WINDOW`; 0 disables neighbour trials). ``search_tol``:
     the greedy search's relative stopping tolerance (default
     :data:`isreplay.search.SEARCH_FTOL`).
     """
-    from isreplay.learn import SEED_STRIDE, STALL_WINDOW, learn, reinforce
+    from isreplay.learn import (JOINT_FLOOR, SEED_STRIDE, STALL_WINDOW, Phase, learn, learn_phased, reinforce,
+                                source_phase_trials, source_phases)
     from isreplay.worlds import make_env
 
     check_seed(seed, n_trials, SEED_STRIDE)
@@ -504,7 +728,15 @@ def learn_in_env(
     template, sampler = policy_template(policy_class, info, memory_states, features)  # checked before any store is made
     chooser = PolicyChooser(info, template, maximize=maximize, theta=theta, normalized=normalized, floor=floor,
                            constraints=constraints, method=method, weights=weights, beta=beta,
-                           search_tol=search_tol)
+                           search_tol=search_tol, sampler=sampler, seed=seed)
+    phased = learner == "is" and chooser.method in ("joint", "mixture") and len(info.sources) > 1
+    if phased and floor is None:
+        floor = chooser.floor = JOINT_FLOOR
+    if phase_trials is not None and not phased:
+        raise PolicyError("--phase-trials applies to joint or mixture learning of several sources (--joint, "
+                          "--method mixture)")
+    if phase_trials is not None and phase_trials < 1:
+        raise PolicyError(f"--phase-trials must be at least 1, got {phase_trials}")
     init_policy = None
     if init is not None:
         init_policy = _policy_arg(init, info.default_features)
@@ -525,13 +757,30 @@ def learn_in_env(
     if learner == "reinforce":
         result = reinforce(env, s, init_policy or template, n_trials, source=source, seed=seed, progress=progress,
                            **(reinforce_options or {}))
-    else:
+    elif chooser.simple:
         result = learn(env, s, template, n_trials, source=source, normalized=normalized, theta_max=theta, seed=seed,
                        explore=explore, init=init_policy, random_policy=sampler, until_stable=until_stable,
-                       progress=progress, choose=None if chooser.simple else chooser, floor=chooser.floor,
-                       flat_sources=chooser.driving_sources,
+                       progress=progress, floor=chooser.floor, flat_sources=chooser.driving_sources,
                        stall_window=STALL_WINDOW if stall_window is None else stall_window,
                        search_tol=chooser.search_tol)
+    else:
+        if phased:
+            per = phase_trials or source_phase_trials(n_trials, len(info.sources))
+            phases = source_phases(info.sources, per) + [
+                Phase(chooser.method, choose=chooser, flat_sources=tuple(chooser.driving_sources))]
+            for ph in phases[:-1]:  # under constraints, each source alone is itself bounded (§4.3.1)
+                if chooser.bounds:
+                    phases[ph.source] = Phase(ph.name, ph.end, choose=PolicyChooser(
+                        info, template, maximize=ph.name, theta=theta, normalized=normalized, floor=floor,
+                        constraints=constraints, sampler=sampler, seed=seed), flat_sources=())
+        else:
+            phases = [Phase("bounded" if chooser.method == "single" else chooser.method, choose=chooser,
+                            flat_sources=() if chooser.explores else tuple(chooser.driving_sources))]
+        result = learn_phased(env, s, template, n_trials, phases, progress=progress, until_stable=until_stable,
+                              normalized=normalized, theta_max=theta, seed=seed, explore=explore, init=init_policy,
+                              random_policy=sampler, floor=chooser.floor,
+                              stall_window=STALL_WINDOW if stall_window is None else stall_window,
+                              search_tol=chooser.search_tol)
     if out is not None and result.best is not None:
         _save_out(result.best, out)
     return result, s.info.sources
@@ -539,14 +788,14 @@ def learn_in_env(
 
 def evaluate_in_env(
     env_id: str, policy: Policy | str | Path, n_trials: int, *, seed: int | None = None,
-    env_kwargs: dict | None = None, external_memory: int | None = None, progress=None,
+    env_kwargs: dict | None = None, external_memory: int | None = None, progress=None, grid: str = "discrete",
 ) -> dict:
     """Monte Carlo evaluation: the mean return per source over ``n_trials`` separate trials."""
     from isreplay.evaluate import evaluate_policy
     from isreplay.worlds import make_env
 
     check_seed(seed, 1)
-    env = make_env(env_id, env_kwargs, external_memory=external_memory)
+    env = make_env(env_id, env_kwargs, external_memory=external_memory, grid=grid)
     pol = _policy_arg(policy, getattr(env.unwrapped, "default_features", None))
     _check_fits(pol, env)
     result = evaluate_policy(env, pol, n_trials, seed=seed, progress=progress)
@@ -591,7 +840,7 @@ def surface_from_store(
 
         if not s.info.world_id:
             raise StoreError(f"{store}: the store does not name its world, so --exact cannot build it")
-        model = finite_model(make_env(s.info.world_id, s.info.world_kwargs, external_memory=s.info.external_memory))
+        model = finite_model(make_env(s.info.world_id, s.info.world_kwargs, external_memory=s.info.external_memory, grid=_store_grid(s.info)))
     if source is not None and source not in s.info.sources:
         raise StoreError(f"unknown source {source!r} (sources: {', '.join(s.info.sources)})")
     result = estimate_surface(data, pol, axes, normalized=normalized, exact_model=model)
@@ -659,7 +908,7 @@ def frontier_from_store(
                     for w in np.linspace(0, 1, sweep_weights)]
     if not s.info.world_id:
         raise StoreError(f"{store}: the store does not name its world, so its policies cannot be judged")
-    env = make_env(s.info.world_id, s.info.world_kwargs, external_memory=s.info.external_memory)
+    env = make_env(s.info.world_id, s.info.world_kwargs, external_memory=s.info.external_memory, grid=_store_grid(s.info))
     if judge == "exact":
         model = finite_model(env)
         from isreplay.exact import exact_returns

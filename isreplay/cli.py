@@ -39,6 +39,17 @@ ExternalMemoryOpt = Annotated[
     Optional[int],
     typer.Option("--external-memory", min=1, help="Wrap the world with K external memory states (thesis §3.1.4)."),
 ]
+
+
+class GridMode(str, Enum):
+    discrete = "discrete"
+    box = "box"
+
+
+GridOpt = Annotated[GridMode, typer.Option(
+    "--grid", help="How to read an integer-grid observation (an integer Box with finite bounds, MultiDiscrete): "
+                   "discrete (default), one row-major index for tabular, factored and fsc policies, with the shape "
+                   "in store.json; or box, the world's own coordinates, for --policy-class boltzmann --features linear.")]
 #: Seeds are stored as 64-bit signed integers (the trials' ``seed`` column).
 SEED_MAX = 2**63 - 1
 
@@ -50,6 +61,16 @@ def _seed_option(help: str):
 class EstimatorName(str, Enum):
     normalized = "normalized"
     unnormalized = "unnormalized"
+
+
+class EstimateName(str, Enum):
+    """The estimators of ``estimate``: eqs. 2.1/2.2 and their per-decision forms (per-step
+    rewards; not offered by optimize/learn, which differentiate eqs. 2.1/2.2)."""
+
+    normalized = "normalized"
+    unnormalized = "unnormalized"
+    per_decision_normalized = "per-decision-normalized"
+    per_decision_unnormalized = "per-decision-unnormalized"
 
 
 # --------------------------------------------------------------------------- helpers
@@ -195,6 +216,7 @@ def simulate(
     seed: Annotated[Optional[int], _seed_option("Seed for the world and the policy; trial k uses S + k")] = None,
     env_kwargs: EnvKwargs = None,
     external_memory: ExternalMemoryOpt = None,
+    grid: GridOpt = GridMode.discrete,
     as_json: JsonFlag = False,
 ) -> None:
     """Run a policy in a world and append its trials to a store."""
@@ -205,7 +227,7 @@ def simulate(
     with _counting_interrupts(store), _trial_progress(trials, quiet=as_json) as progress:
         result = simulate_to_store(
             env, policy, trials, store, seed=seed, env_kwargs=kwargs, external_memory=external_memory,
-            progress=progress,
+            progress=progress, grid=grid.value,
         )
     if as_json:
         _print_json(result)
@@ -262,18 +284,87 @@ def validate(
         raise typer.Exit(code=1)
 
 
+class CIMethod(str, Enum):
+    bootstrap = "bootstrap"
+    m_out_of_n = "m-out-of-n"
+    percentile = "percentile"
+    studentized = "studentized"
+    bca = "bca"
+    bernstein = "bernstein"
+    hcope = "hcope"
+    normal = "normal"
+
+
+def _check_level(value: float | None) -> float | None:
+    if value is not None and not 0.0 < value < 1.0:
+        raise typer.BadParameter(f"must be a level between 0 and 1 (e.g. 0.95), got {value:g}")
+    return value
+
+
+CIOpt = Annotated[Optional[float], typer.Option(
+    "--ci", callback=_check_level, metavar="LEVEL",
+    help="Add a confidence interval at this level (e.g. 0.95) to every source: ci_low/ci_high/ci_method in --json, "
+         "[low, high] beside the value in the text.")]
+CIMethodOpt = Annotated[CIMethod, typer.Option(
+    "--ci-method",
+    help="bootstrap (default: m-out-of-n, which covered best in benchmarks/ci_coverage.py): trials resampled "
+         "with the mixture denominators recomputed from each resample's behaviour-policy counts; m-out-of-n: the "
+         "studentized bootstrap on resamples of n^0.8 trials, which keeps the skew heavy-tailed weights give the "
+         "estimate; percentile, studentized, bca: those bootstrap intervals on resamples of n; normal: estimate "
+         "± z·stderr. All of these are approximate, and say when they are unreliable (low ESS, weight "
+         "concentration, Pareto k̂ of the weights' tail > 0.7). hcope: the "
+         "high-confidence LOWER bound of Thomas et al. (AAAI 2015) on truncated importance-weighted returns "
+         "(truncation chosen on a 5% split; ci_high is null); bernstein: two-sided empirical-Bernstein bounds on "
+         "truncated weights. hcope and bernstein assume every return lies in the return range (--return-range) "
+         "and that the behaviour policies cover the target; they hold for independent trials whatever the "
+         "weights' tail, and are wide.")]
+ReturnRangeOpt = Annotated[Optional[str], typer.Option(
+    "--return-range", metavar="LOW:HIGH",
+    help="Every return lies in [LOW, HIGH] (for --ci-method hcope/bernstein and the safety test). Default: the "
+         "world's reward_space bounds x its horizon, [min(0, low·T), max(0, high·T)], when the store names a world "
+         "that declares them; else the stored returns' min and max (a note says so: an assumption).")]
+
+
+def _return_range(text: str | None) -> tuple[float, float] | None:
+    if text is None:
+        return None
+    try:
+        lo, hi = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise typer.BadParameter(f"must be LOW:HIGH, got {text!r}", param_hint="--return-range") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise typer.BadParameter(f"must be finite with LOW < HIGH, got {text!r}", param_hint="--return-range")
+    return lo, hi
+
+
+def _ci_text(s: dict, ci: dict | None = None) -> str:
+    """``  [low, high]`` (or ``[>= low]`` for a lower bound) when the source has an
+    interval, marked ``(unreliable)`` when the interval's notes say why."""
+    if "ci_method" not in s:
+        return ""
+    mark = " (unreliable)" if ci is not None and not ci.get("reliable", True) else ""
+    if s["ci_high"] is None and s["ci_low"] is not None:
+        return f"  [>= {_fmt(s['ci_low'])}]{mark}"
+    return f"  [{_fmt(s['ci_low'])}, {_fmt(s['ci_high'])}]{mark}"
+
+
 @app.command()
 def estimate(
     store: Annotated[Path, typer.Argument(help="Store directory.")],
     target: Annotated[Path, typer.Option("--target", help="Target policy spec (JSON file).")],
     estimator: Annotated[
-        EstimatorName, typer.Option("--estimator", help="normalized (thesis eq. 2.2) or unnormalized (eq. 2.1).")
-    ] = EstimatorName.normalized,
+        EstimateName, typer.Option("--estimator", help="normalized (thesis eq. 2.2) or unnormalized (eq. 2.1); "
+                                   "per-decision-normalized / per-decision-unnormalized weight each step's reward "
+                                   "by its prefix's mixture weight (needs every trial's behaviour spec).")
+    ] = EstimateName.normalized,
     allow_support_violations: Annotated[bool, typer.Option(
         "--allow-support-violations",
         help="Print the estimate and exit 0 even when the target can take actions no behaviour policy could take "
              "(the estimate is then biased, and the notes say so). Without it such an estimate is refused: "
              "exit 1.")] = False,
+    ci: CIOpt = None,
+    ci_method: CIMethodOpt = CIMethod.bootstrap,
+    return_range: ReturnRangeOpt = None,
     as_json: JsonFlag = False,
 ) -> None:
     """Estimate a target policy's return on every reward source from a store.
@@ -283,7 +374,9 @@ def estimate(
     """
     from isreplay.api import estimate_from_store
 
-    est = estimate_from_store(store, target, normalized=estimator is EstimatorName.normalized)
+    est = estimate_from_store(store, target, normalized=estimator in (EstimateName.normalized, EstimateName.per_decision_normalized),
+                              per_decision=estimator.value.startswith("per-decision"),
+                              ci=ci, ci_method=ci_method.value, return_range=_return_range(return_range))
     d = est.to_dict()
     refuse = bool(est.support_violations) and not allow_support_violations and not est.degenerate
     if as_json:
@@ -292,10 +385,11 @@ def estimate(
         for note in d["notes"]:
             typer.echo(f"note: {note}", err=True)
     else:
-        typer.echo(f"{d['estimator']} importance-sampling estimate from {d['n_trials']} trials")
+        typer.echo(f"{d['estimator']} importance-sampling estimate from {d['n_trials']} trials"
+                   + (f"; {d['ci']['level']:g} interval by {d['ci']['method']}" if "ci" in d else ""))
         for name, s in d["sources"].items():
             typer.echo(
-                f"  {name}: {_fmt(s['value'])} ± {_fmt(s['stderr'])}   ESS {_fmt(s['ess'])}   Σw̃² {_fmt(s['sum_sq_weights'])}"
+                f"  {name}: {_fmt(s['value'])} ± {_fmt(s['stderr'])}{_ci_text(s, d.get('ci'))}   ESS {_fmt(s['ess'])}   Σw̃² {_fmt(s['sum_sq_weights'])}"
             )
         for note in d["notes"]:
             typer.echo(f"note: {note}", err=True)
@@ -317,12 +411,14 @@ def exact(
     policy: Annotated[Path, typer.Option("--policy", help="Policy spec (JSON file).")],
     env_kwargs: EnvKwargs = None,
     external_memory: ExternalMemoryOpt = None,
+    grid: GridOpt = GridMode.discrete,
     as_json: JsonFlag = False,
 ) -> None:
     """Exact expected return of a policy on a finite world (Markov-chain propagation)."""
     from isreplay.api import exact_for_env
 
-    result = exact_for_env(env, policy, env_kwargs=_parse_env_kwargs(env_kwargs), external_memory=external_memory)
+    result = exact_for_env(env, policy, env_kwargs=_parse_env_kwargs(env_kwargs), external_memory=external_memory,
+                           grid=grid.value)
     if as_json:
         _print_json(result)
         return
@@ -411,6 +507,29 @@ def _print_search(d: dict, source: str | None) -> None:
         typer.echo(f"  constraint {c['constraint']}: estimate {_fmt(c['estimate'])}, margin {_fmt(c['margin'])} ({'met' if c['met'] else 'NOT met'})")
 
 
+def _print_safety(d: dict, maximize: str | None, as_json: bool) -> None:
+    """The safety test's outcome: the accepted policy, or "no solution found" with each bound."""
+    t = d["safety_test"]
+    if as_json:
+        _print_json(d)
+        return
+    if d["solution"] is None:
+        typer.echo(f"no solution found: the candidate chosen on {t['n_candidate_trials']} trials fails the safety test "
+                   f"on {t['n_safety_trials']} held-out trials ({t['method']} bounds at confidence {t['confidence']:g})")
+    else:
+        _print_search(d, maximize)
+        typer.echo(f"safety test passed on {t['n_safety_trials']} held-out trials ({t['method']} bounds at "
+                   f"confidence {t['confidence']:g}; chosen on {t['n_candidate_trials']})")
+    for c in t["bounds"]:
+        typer.echo(f"  constraint {c['constraint']}: {c['side']} bound {_fmt(c['bound'])} (estimate "
+                   f"{_fmt(c['estimate'])}) {'meets it' if c['met'] else 'does NOT meet it'}"
+                   + ("" if c.get("reliable", True) else " (the bound is unreliable)"))
+    for note in d.get("notes", []):
+        typer.echo(f"note: {note}", err=True)
+    if d["solution"] is not None:
+        typer.echo(f"wrote {d['out']}")
+
+
 @app.command()
 def optimize(
     store: Annotated[Path, typer.Argument(help="Store directory.")],
@@ -429,6 +548,16 @@ def optimize(
     beta: BetaOpt = None,
     floor: FloorOpt = None,
     search_tol: SearchTolOpt = None,
+    confidence: Annotated[Optional[float], typer.Option(
+        "--confidence", callback=_check_level, metavar="LEVEL",
+        help="The safety test: split the trials (40% choose, 60% held out), choose on one part, and accept the "
+             "policy only if, on the held-out part, the lower bound (upper, for <=) of every --constraint's source "
+             "at this confidence meets it; else print 'no solution found' with each bound (exit 0, \"solution\": "
+             "null in --json, nothing written to --out).")] = None,
+    safety_method: Annotated[Optional[CIMethod], typer.Option(
+        "--ci-method", help="The bound of the safety test: hcope (default; needs the return range) or any "
+                            "--ci-method of 'estimate'.")] = None,
+    return_range: ReturnRangeOpt = None,
     as_json: JsonFlag = False,
 ) -> None:
     """Find the policy of a class that maximises the estimate (greedy search, thesis §2.6; ch. 4 with several sources)."""
@@ -437,9 +566,14 @@ def optimize(
     m, w, b = _method_args(method, joint, weights, alpha, beta)
     result = optimize_store(store, policy_class.value, memory_states=memory_states, features=features, maximize=maximize,
                             theta=theta, normalized=estimator is EstimatorName.normalized, out=out, floor=floor,
-                            constraints=constraint or (), method=m, weights=w, beta=b, search_tol=search_tol)
+                            constraints=constraint or (), method=m, weights=w, beta=b, search_tol=search_tol,
+                            confidence=confidence, ci_method="hcope" if safety_method is None else safety_method.value,
+                            return_range=_return_range(return_range))
     d = result.to_dict()
-    d["out"] = str(out)
+    d["out"] = str(out) if confidence is None or d["solution"] is not None else None
+    if confidence is not None:
+        _print_safety(d, maximize, as_json)
+        return
     if d.get("feasible") is False:
         typer.echo("warning: infeasible: no policy found meets every constraint; the margins shown are the best found", err=True)
     if as_json:
@@ -461,7 +595,7 @@ def learn(
     theta: ThetaOpt = None,
     estimator: EstimatorOpt = EstimatorName.normalized,
     seed: Annotated[Optional[int], _seed_option("Seed; trial k uses the seed S·1000003 + k, so reruns continue reproducibly")] = None,
-    out: Annotated[Optional[Path], typer.Option("--out", help="Write the final chosen policy here (JSON).")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="Write the final policy here (JSON): chosen on the whole store after the last trial (one source: the largest estimate minus 0.5 sigma sqrt(sum w~^2) among the greedy optimum and the stored policies).")] = None,
     explore: Annotated[Explore, typer.Option("--explore", help="greedy: maximise the estimate; random: sample policies (thesis fig 2.4).")] = Explore.greedy,
     init: Annotated[Optional[Path], typer.Option("--init", help="First policy (default: uniform; random for fsc and factored).")] = None,
     learner: Annotated[Learner, typer.Option("--learner", help="is: importance sampling; reinforce: Williams' REINFORCE baseline.")] = Learner.is_,
@@ -475,15 +609,24 @@ def learn(
     weights: WeightsOpt = None,
     alpha: AlphaOpt = None,
     beta: BetaOpt = None,
-    floor: FloorOpt = None,
+    floor: Annotated[Optional[float], typer.Option("--floor", min=0.0, max=0.5, help="Smallest probability search may use (default 1e-3; 0.02 for --joint and --method mixture, whose joint climb needs trials that stray from the per-source optima to see a compromise).")] = None,
     search_tol: SearchTolOpt = None,
+    phase_trials: Annotated[Optional[int], typer.Option("--phase-trials", min=1, help="--joint or --method mixture: trials of each source's own phase (thesis §4.2 step 1: single-source learning of source 1, then of source 2, ... until the store holds N, 2N, ... trials; the joint climb from their α-mixture runs the rest). Default: 30 % of --trials each of two sources (60 % split among the sources), at least 10.")] = None,
     step_size: Annotated[float, typer.Option("--step-size", min=0.0, help="REINFORCE: initial step size α₀.")] = 0.01,
     step_decay: Annotated[float, typer.Option("--step-decay", min=0.0, help="REINFORCE: α_t = α₀ / (1 + decay·t).")] = 0.0,
     baseline: Annotated[Optional[float], typer.Option("--baseline", min=0.0, max=1.0, help="REINFORCE: decay of the moving-average return baseline (omit with --no-baseline).")] = 0.9,
     no_baseline: Annotated[bool, typer.Option("--no-baseline", help="REINFORCE without a baseline.")] = False,
     as_json: JsonFlag = False,
 ) -> None:
-    """The live loop: optimise on the store, run one trial, append it, repeat."""
+    """The live loop: optimise on the store, run one trial, append it, repeat.
+
+    Several sources (--joint, --method mixture) learn in phases: each source alone
+    first (--phase-trials each), then the joint climb from the α-mixture of their
+    optima (thesis §4.2). With --constraint, while no stored policy meets the
+    constraints the first unmet one is pushed (phase "push SOURCE"), then the bounded
+    maximisation runs (phase "bounded", thesis §4.3.1). Each trial's phase is shown
+    in [brackets] and listed in --json ("phases", "phase_spans"). Phase boundaries
+    are trial counts of the store: rerun the same command to continue in its phase."""
     from isreplay.api import learn_in_env
     from isreplay.learn import SEED_STRIDE
 
@@ -494,7 +637,8 @@ def learn(
         if not as_json:
             est = "" if it.estimate is None else f"  estimate {_fmt(it.estimate)}"
             note = "  (neighbour of the greedy policy)" if it.explored else ""
-            typer.echo(f"trial {it.trial_number:5d}/{trials}  return {', '.join(_fmt(v) for v in it.returns)}{est}{note}", err=True)
+            phase = "" if it.phase is None else f"  [{it.phase}]"
+            typer.echo(f"trial {it.trial_number:5d}/{trials}{phase}  return {', '.join(_fmt(v) for v in it.returns)}{est}{note}", err=True)
 
     with _counting_interrupts(store, "; run the same command to continue"):
         result, sources = learn_in_env(
@@ -504,7 +648,7 @@ def learn(
             env_kwargs=_parse_env_kwargs(env_kwargs), external_memory=external_memory, out=out, progress=progress,
             floor=floor, constraints=constraint or (), method=m, weights=w, beta=b,
             reinforce_options={"step_size": step_size, "step_decay": step_decay, "baseline": None if no_baseline else baseline},
-            stall_window=stall_window, search_tol=search_tol,
+            stall_window=stall_window, search_tol=search_tol, phase_trials=phase_trials,
         )
     d = result.to_dict(sources)
     if as_json:
@@ -525,6 +669,7 @@ def evaluate(
     seed: Annotated[Optional[int], _seed_option("Seed for the world and the policy")] = None,
     env_kwargs: EnvKwargs = None,
     external_memory: ExternalMemoryOpt = None,
+    grid: GridOpt = GridMode.discrete,
     as_json: JsonFlag = False,
 ) -> None:
     """Monte Carlo evaluation of a policy: mean return per source with its standard error."""
@@ -535,7 +680,7 @@ def evaluate(
     try:
         with _trial_progress(trials, quiet=as_json) as progress:
             result = evaluate_in_env(env, policy, trials, seed=seed, env_kwargs=kwargs,
-                                     external_memory=external_memory, progress=progress)
+                                     external_memory=external_memory, progress=progress, grid=grid.value)
     except KeyboardInterrupt:
         ran = 0 if progress is None else progress.done
         _interrupted(f"nothing was written (evaluate keeps no trials); {ran} of {trials} trials had run")
@@ -622,6 +767,85 @@ def frontier(
                    + ("  yes" if p["dominated"] else ""))
     typer.echo(f"hypervolume {_fmt(d['hypervolume'])} above reference point {d['reference_point']}")
     typer.echo(f"wrote {out}")
+
+
+class ExportFormat(str, Enum):
+    steps = "steps"
+    minari = "minari"
+
+
+@app.command("import")
+def import_(
+    log: Annotated[str, typer.Argument(help="A step log (.csv or .parquet, one row per step), or minari:DATASET "
+                                            "(a Minari dataset id or local path).")],
+    store: Annotated[Path, typer.Option("--store", help="Store directory (created if needed; else appended to).")],
+    behaviour_policy: Annotated[Optional[list[str]], typer.Option(
+        "--behaviour-policy", help="SPEC (a JSON policy file) for every episode, or ID=SPEC for the episodes of one "
+                                   "behaviour id (repeatable). Episodes with a spec get mixture weights; the others "
+                                   "need logged probabilities (per-trial weights).")] = None,
+    world: Annotated[Optional[str], typer.Option("--world", help="World id for the store's world and spaces (else the "
+                                                                  "log's metadata, an existing store, or the observed ranges).")] = None,
+    env_kwargs: EnvKwargs = None,
+    episode_col: Annotated[str, typer.Option("--episode-col", help="Episode id column.")] = "eps_id",
+    step_col: Annotated[str, typer.Option("--step-col", help="Step index column.")] = "t",
+    first_step: Annotated[int, typer.Option("--first-step", help="The step index of each episode's first step.")] = 0,
+    obs_col: Annotated[Optional[list[str]], typer.Option("--obs-col", help="Observation column: one integer column, or "
+                                                                           "several numeric ones for a vector (repeatable; default obs, or obs_0, obs_1, ...).")] = None,
+    action_col: Annotated[str, typer.Option("--action-col", help="Action column.")] = "actions",
+    reward_col: Annotated[Optional[list[str]], typer.Option("--reward-col", help="Reward column, one per source (repeatable; "
+                                                                                 "default rewards, or every rewards_<source>).")] = None,
+    prob_col: Annotated[Optional[str], typer.Option("--prob-col", help="Behaviour probability of the logged action (default action_prob).")] = None,
+    logp_col: Annotated[Optional[str], typer.Option("--logp-col", help="Its log-probability instead (default action_logp, used when present).")] = None,
+    policy_col: Annotated[Optional[str], typer.Option("--policy-col", help="Behaviour-policy id column (default policy_id when present).")] = None,
+    propensity_info: Annotated[Optional[str], typer.Option("--propensity-info", help="minari: the infos key holding each step's behaviour probability.")] = None,
+    skip_bad_episodes: Annotated[bool, typer.Option("--skip-bad-episodes", help="Import the good episodes and list the bad ones "
+                                                                              "(without it, any bad value imports nothing: exit 1).")] = False,
+    as_json: JsonFlag = False,
+) -> None:
+    """Import logged steps from another system (a CSV/Parquet step log, RLlib's names by default, or a Minari dataset).
+
+    Every value is checked before anything is written: a missing or repeated step, a probability outside (0, 1],
+    a reward that is not a finite number, an action outside the action space, or an episode split across two
+    behaviour ids is reported with its row (counted from 1 after the header) and column, and nothing is imported.
+    """
+    from isreplay.io import StepColumns, import_minari, import_steps
+
+    kwargs = _parse_env_kwargs(env_kwargs)
+    if log.startswith("minari:"):
+        result = import_minari(log[len("minari:"):], store, behaviour=behaviour_policy or (), propensity_info=propensity_info,
+                               world=world, env_kwargs=kwargs, skip_bad=skip_bad_episodes)
+    else:
+        cols = StepColumns(episode=episode_col, step=step_col, obs=tuple(obs_col) if obs_col else None, action=action_col,
+                           rewards=tuple(reward_col) if reward_col else None, prob=prob_col, logp=logp_col,
+                           policy=policy_col, first_step=first_step)
+        result = import_steps(log, store, cols, behaviour=behaviour_policy or (), world=world, env_kwargs=kwargs,
+                              skip_bad=skip_bad_episodes)
+    if as_json:
+        _print_json(result)
+        return
+    typer.echo(f"imported {result['n_trials']} trials ({result['n_steps']} steps) from {log} into {store}")
+    for pid, n in result["trials_per_policy"].items():
+        typer.echo(f"  policy {pid}: {n} trials")
+    for sk in result["skipped"]:
+        where = f"row {sk['row']}, " if sk["row"] is not None else ""
+        typer.echo(f"skipped episode {sk['episode']}: {where}column '{sk['column']}': {sk['problem']}", err=True)
+
+
+@app.command()
+def export(
+    store: Annotated[Path, typer.Argument(help="Store directory.")],
+    format: Annotated[ExportFormat, typer.Option("--format", help="steps (a long-format step log, RLlib's names) or minari.")],
+    out: Annotated[str, typer.Option("--out", help="steps: FILE.parquet or FILE.csv; minari: a dataset id or a local path.")],
+    as_json: JsonFlag = False,
+) -> None:
+    """Write a store as a step log or a Minari dataset (with its specs, so that 'import' gives it back)."""
+    from isreplay.io import export_minari, export_steps
+
+    result = export_steps(store, out) if format is ExportFormat.steps else export_minari(store, out)
+    if as_json:
+        _print_json(result)
+        return
+    typer.echo(f"exported {result['n_trials']} trials ({result['n_steps']} steps) of {store} to {out}")
 
 
 # --------------------------------------------------------------------------- entry point

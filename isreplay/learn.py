@@ -25,9 +25,9 @@ import itertools
 import os
 import warnings
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Iterator, Literal
+from typing import Callable, Iterator, Literal, Sequence
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -288,6 +288,7 @@ class Iteration:
     converged: bool | None
     explored: bool = False  # the policy run was a neighbour of the greedy choice (stalled estimate)
     greedy: Policy | None = None  # the greedy choice, where a neighbour ran instead
+    phase: str | None = None  # the phase of a phased run (:func:`learn_phased`), e.g. "source1", "joint"
 
 
 @dataclass
@@ -307,6 +308,8 @@ class LearnResult:
             "stopped_stable": self.stopped_stable,
             "returns": [{s: float(it.returns[k]) for k, s in enumerate(sources)} for it in self.iterations],
             "neighbour_trials": [it.trial_number for it in self.iterations if it.explored],
+            "phases": [it.phase for it in self.iterations],
+            "phase_spans": phase_spans(self.iterations),
         }
 
 
@@ -546,6 +549,146 @@ def is_stable(
     p = np.stack(params[-(window + 1):])
     e = np.asarray(estimates[-(window + 1):])
     return bool(np.all(np.abs(np.diff(p, axis=0)) <= param_tol) and np.all(np.abs(np.diff(e)) <= value_tol))
+
+
+# --------------------------------------------------------------------------- phases
+#: Joint learning (thesis §4.2, fig 4.1 step 1): the share of the run's trials that the
+#: source phases take together, split evenly among the sources (30 % each of two); the
+#: joint climb from their α-mixture runs the rest (:func:`source_phase_trials`).
+SOURCE_PHASES_SHARE = 0.6
+#: A source phase has at least this many trials, where the run has room for them.
+MIN_PHASE_TRIALS = 10
+#: The default probability floor of joint and mixture learning (``learn --joint``): the
+#: joint climb from the mixture of near-deterministic per-source optima sees a
+#: compromise only in trials that stray from them. Measured (cooperate world, 150
+#: trials, seeds 0-4, exact): floor 0.02 reaches >= 18 on both sources on 4 of 5 seeds,
+#: floor 1e-3 on none (it stays on the mixture's (14, 14) or its source-2 phase ends on
+#: the lower arm).
+JOINT_FLOOR = 0.02
+
+
+@dataclass(frozen=True)
+class Phase:
+    """One stretch of a phased learning run (:func:`learn_phased`).
+
+    ``name`` labels its trials (:attr:`Iteration.phase`). ``end``: the number of trials
+    the store holds when the phase is over (``None``: the run's ``n_trials``); phase
+    boundaries are trial counts of the store, so a rerun continues in the right phase.
+    The phase either maximises ``source`` alone, by the single-source greedy loop of
+    :func:`learn` (its stall escape and flat-estimate exploration included), or chooses
+    each policy with ``choose`` (as :func:`learn` takes it). A chooser with a method
+    ``phase_label(n)`` names each trial it chose on a store of ``n`` trials itself
+    (bounded maximisation: ``push collisions`` until a stored policy meets the
+    constraints, then ``bounded``). ``flat_sources``: see :func:`learn`.
+    """
+
+    name: str
+    end: int | None = None
+    source: int | None = None
+    choose: Callable[[ReplayData], tuple[Policy, float | None, float | None, bool]] | None = None
+    flat_sources: tuple[int, ...] | None = None
+
+
+def source_phase_trials(n_trials: int, n_sources: int, share: float = SOURCE_PHASES_SHARE,
+                        minimum: int = MIN_PHASE_TRIALS) -> int:
+    """Trials of each source's own phase in joint learning of ``n_trials`` trials:
+    ``share · n_trials / n_sources`` rounded, at least ``minimum``, at most
+    ``n_trials // n_sources`` (so 150 trials of two sources: 45, 45, then 60 joint)."""
+    if n_sources < 1:
+        raise ValueError(f"Expect at least one source, actually: {n_sources}")
+    per = max(int(minimum), int(round(share * n_trials / n_sources)))
+    return max(1, min(per, n_trials // n_sources))
+
+
+def source_phases(sources: Sequence[str], per_source: int, flat: bool = True) -> list[Phase]:
+    """Fig 4.1 step 1 as phases of the loop: source i alone, single-source greedy
+    learning, until the store holds (i + 1) · ``per_source`` trials."""
+    if per_source < 1:
+        raise ValueError(f"Expect `per_source` of at least 1 trial, actually: {per_source}")
+    return [Phase(name, (i + 1) * per_source, source=i, flat_sources=(i,) if flat else None)
+            for i, name in enumerate(sources)]
+
+
+def phase_spans(iterations: Sequence[Iteration]) -> list[dict]:
+    """Consecutive trials of one phase: ``[{"phase", "first_trial", "last_trial"}, ...]``."""
+    spans: list[dict] = []
+    for it in iterations:
+        if spans and spans[-1]["phase"] == it.phase and spans[-1]["last_trial"] == it.trial_number - 1:
+            spans[-1]["last_trial"] = it.trial_number
+        else:
+            spans.append({"phase": it.phase, "first_trial": it.trial_number, "last_trial": it.trial_number})
+    return spans
+
+
+def learn_phased(
+    env,
+    store: Store,
+    template: Policy,
+    n_trials: int,
+    phases: Sequence[Phase],
+    *,
+    progress: Callable[[Iteration], None] | None = None,
+    until_stable: int | None = None,
+    **options,
+) -> LearnResult:
+    """:func:`learn` in phases: each phase in turn until the store holds its ``end``
+    trials, the last one until it holds ``n_trials`` (thesis §4.2: each source's
+    optimum first, then the joint climb from their α-mixture; §4.3.1: the first unmet
+    constraint pushed before the bounded maximisation).
+
+    A phase whose end the store has already reached is skipped, so a rerun (or a run
+    after Ctrl-C) continues in the phase it stopped in. Every trial is marked with its
+    phase (:attr:`Iteration.phase`). The result's ``best`` is the last phase's final
+    choice, made on the final store (:func:`learn`); ``until_stable`` applies to the
+    last phase only. ``options`` go to :func:`learn` (``source``, ``choose`` and
+    ``flat_sources`` come from each phase).
+
+    Each phase is one :func:`learn` call, holding the store's lock for that phase; a
+    second run that takes the lock between two phases stops this one with
+    :class:`StoreError` (nothing is lost: run it again to continue).
+    """
+    if not phases:
+        raise ValueError("Expect at least one phase")
+    counted = stored_trial_count(store)
+    first = store.load().n_trials if counted is None else counted
+    total = LearnResult(n_trials=first)
+    have = first
+    for index, phase in enumerate(phases):
+        last = index == len(phases) - 1
+        end = n_trials if last or phase.end is None else min(phase.end, n_trials)
+        if not last and have >= end:
+            continue
+        label = getattr(phase.choose, "phase_label", None)
+
+        def tagged(it: Iteration, phase: Phase = phase, label=label) -> None:
+            it = replace(it, phase=(label(it.trial_number - 1) if label is not None else None) or phase.name)
+            total.iterations.append(it)
+            if progress is not None:
+                progress(it)
+
+        kw = dict(options)
+        if phase.choose is None:
+            kw["source"] = phase.source if phase.source is not None else kw.get("source", 0)
+        if phase.flat_sources == ():  # the chooser explores flat estimates itself
+            kw["random_policy"] = kw.get("random_policy") if kw.get("explore") == "random" else None
+            kw["flat_sources"] = None
+        elif phase.flat_sources is not None:
+            kw["flat_sources"] = list(phase.flat_sources)
+        if hasattr(phase.choose, "explore_below"):
+            phase.choose.explore_below = end  # in the loop only: the final choice is never a random draw
+        try:
+            res = learn(env, store, template, end, choose=phase.choose, progress=tagged,
+                        until_stable=until_stable if last else None, **kw)
+        except Interrupted as e:
+            kept = len(total.iterations) if e.total is None else e.total - first
+            raise Interrupted(store.path, kept, e.total) from None
+        have = total.n_trials = res.n_trials
+        if last:
+            total.best, total.best_estimate, total.stopped_stable = res.best, res.best_estimate, res.stopped_stable
+            if res.stopped_stable and hasattr(phase.choose, "explore_below"):
+                phase.choose.explore_below = 0
+                total.best, total.best_estimate, _, _ = phase.choose(store.load())
+    return total
 
 
 # --------------------------------------------------------------------------- REINFORCE baseline

@@ -33,7 +33,8 @@ from typing import Sequence
 import numpy as np
 
 from isreplay.errors import EstimationError, PolicyError
-from isreplay.estimators import Estimate, MixtureEstimator, ReplayData, estimate_value_and_grad
+from isreplay.estimators import (Estimate, MixtureEstimator, ReplayData, WeightSums, behaviour_log_likelihoods,
+                                 estimate_value_and_grad)
 from isreplay.policies import MixturePolicy, Policy
 from isreplay.policies.base import DEFAULT_FLOOR
 from isreplay.search import (
@@ -160,7 +161,7 @@ class VectorObjective:
         if self.theta_max is not None and vg.sum_sq > self.theta_max:
             return False
         srcs = self.data.batch.sources
-        return all(b.margin(vg.values[_index(srcs, b.source)]) >= 0 for b in self.bounds)
+        return _meets(vg.values, self.bounds, srcs)
 
     def scalar(self, weights: np.ndarray):
         """A function for :func:`conjugate_gradient_ascent`: weights · R(θ), −inf if infeasible."""
@@ -240,6 +241,57 @@ def candidate_starts(data: ReplayData, template: Policy) -> list[Policy]:
     return out
 
 
+#: Pairs (feasible start, better infeasible start) searched by :func:`boundary_start`, per side.
+BOUNDARY_PAIRS = 3
+#: Bisection steps along each segment of :func:`boundary_start`.
+BOUNDARY_STEPS = 20
+
+
+def boundary_start(
+    obj: "VectorObjective",
+    weights: np.ndarray,
+    constraints,
+    feasible: Sequence[np.ndarray],
+    feasible_values: Sequence[np.ndarray],
+    better: Sequence[np.ndarray],
+    better_values: Sequence[np.ndarray],
+    *,
+    pairs: int = BOUNDARY_PAIRS,
+    steps: int = BOUNDARY_STEPS,
+) -> np.ndarray:
+    """A starting point for the bounded search (§4.3.1) on the edge of the feasible region.
+
+    The best feasible sampled policy θ_f can sit on a plateau: where the trials that
+    score on the maximised source weigh e⁻⁴⁰ against the others (they broke a bound),
+    its estimate and gradient vanish and the ascent stops where it starts. Sampled
+    policies that score better but break a bound (θ_g) show the way: along each segment
+    θ_f + t (θ_g − θ_f) the last feasible t is found by bisection (``steps`` halvings;
+    a single crossing is assumed), for the ``pairs`` best feasible and the ``pairs``
+    best infeasible starts by ``weights · R̂``. Returns the point with the highest
+    ``weights · R̂`` among θ_f's and those edge points.
+    """
+    w = np.asarray(weights, float)
+    fs = sorted(range(len(feasible)), key=lambda k: -float(w @ feasible_values[k]))[:pairs]
+    gs = sorted(range(len(better)), key=lambda k: -float(w @ better_values[k]))[:pairs]
+    best_x, best_v = feasible[fs[0]], float(w @ feasible_values[fs[0]])
+    for f in fs:
+        xf = np.asarray(feasible[f], float)
+        for g in gs:
+            xg = np.asarray(better[g], float)
+            lo, hi, at = 0.0, 1.0, None
+            for _ in range(steps):
+                mid = 0.5 * (lo + hi)
+                x = constraints.project(xf + mid * (xg - xf))
+                vg = obj.values(x, need_grad=False)
+                if obj.feasible(vg):
+                    lo, at = mid, (x, float(w @ vg.values))
+                else:
+                    hi = mid
+            if at is not None and at[1] > best_v:
+                best_x, best_v = at
+    return best_x
+
+
 def bounded_maximize(
     data: ReplayData,
     template: Policy,
@@ -257,34 +309,41 @@ def bounded_maximize(
     If no sampled policy of the class meets every bound, the bounds are taken in the
     order given: with i the first bound that no sampled policy meets together with all
     earlier ones, source i is pushed towards its bound (maximised for ``>=``, minimised
-    for ``<=``) subject to the earlier bounds, and the result says so (``phase``).
+    for ``<=``) subject to the earlier bounds, and the result says so (``phase``, and
+    ``details["pushing"]``: the bound pushed, ``None`` when a sampled policy met them all).
+    The ascent starts from the best sampled policy that meets the bounds in force, or
+    from the edge of their feasible region towards better ones (:func:`boundary_start`).
     """
     sources = data.batch.sources
     bounds = tuple(bounds)
-    starts = candidate_starts(data, template)
-    vals = {j: _all_values(p, data, normalized) for j, p in enumerate(starts)}
-    vals = {j: v for j, v in vals.items() if np.all(np.isfinite(v[0])) and (theta_max is None or v[1] <= theta_max)}
+    starts, vals = start_values(data, template, normalized, theta_max)
 
-    def meets(v: np.ndarray, upto: int) -> bool:
-        return all(b.margin(v[_index(sources, b.source)]) >= 0 for b in bounds[:upto])
+    def meets(j: int, upto: int) -> bool:
+        return _meets(vals[j][0], bounds[:upto], sources)
 
     target_w, active, phase = np.asarray(weights, float), bounds, label
-    feasible_starts = [j for j, (v, _) in vals.items() if meets(v, len(bounds))]
-    if bounds and not feasible_starts:
-        i = next(i for i in range(len(bounds)) if not any(meets(v, i + 1) for v, _ in vals.values())) if vals else 0
+    feasible_starts = [j for j in vals if meets(j, len(bounds))]
+    i = pushed_bound(bounds, [v for v, _ in vals.values()], sources)
+    if i is not None:
         b = bounds[i]
         target_w = np.zeros(len(sources))
         target_w[_index(sources, b.source)] = b.sign
         active = bounds[:i]
         phase = f"seek feasibility: pushing {b} subject to {', '.join(map(str, active)) or 'nothing'}"
-        feasible_starts = [j for j, (v, _) in vals.items() if meets(v, i)]
+        feasible_starts = [j for j in vals if meets(j, i)]
     obj = VectorObjective(data, template, normalized, active, theta_max)
+    constraints = template.constraints(floor)
     if feasible_starts:
         j = max(feasible_starts, key=lambda k: float(target_w @ vals[k][0]))
         x0 = starts[j].params
+        feasible_set, top = set(feasible_starts), float(target_w @ vals[j][0])
+        better = [k for k in vals if k not in feasible_set and float(target_w @ vals[k][0]) > top]
+        if better:
+            x0 = boundary_start(obj, target_w, constraints, [starts[k].params for k in feasible_starts],
+                                [vals[k][0] for k in feasible_starts], [starts[k].params for k in better],
+                                [vals[k][0] for k in better])
     else:
         x0 = template.params
-    constraints = template.constraints(floor)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ConvergenceWarning)
         res = conjugate_gradient_ascent(obj.scalar(target_w), constraints.project(x0), constraints, max_iter=max_iter)
@@ -292,11 +351,78 @@ def bounded_maximize(
         warnings.warn(w.message, w.category, stacklevel=2)
     best = template.with_params(res.theta)
     est = MixtureEstimator(normalized).estimate(best, data)
-    out = MultiResult(best, est, "bounded" if bounds else "single", bounds, phase, res.converged, res.message)
+    details = {"pushing": None if i is None else str(bounds[i])} if bounds else {}
+    out = MultiResult(best, est, "bounded" if bounds else "single", bounds, phase, res.converged, res.message, details)
     if bounds and not out.feasible:
         out = MultiResult(best, est, out.method, bounds, phase, res.converged,
-                          "infeasible: no policy found meets every constraint; margins show the best found")
+                          "infeasible: no policy found meets every constraint; margins show the best found", details)
     return out
+
+
+def _meets(values: np.ndarray, bounds: Sequence[Bound], sources: Sequence[str]) -> bool:
+    return all(b.margin(values[_index(sources, b.source)]) >= 0 for b in bounds)
+
+
+def start_values(
+    data: ReplayData, template: Policy, normalized: bool = True, theta_max: float | None = None,
+) -> tuple[list[Policy], dict[int, tuple[np.ndarray, float]]]:
+    """The sampled policies that can start a search of ``template``'s class
+    (:func:`candidate_starts`) and, for those with a finite estimate (and Σ w̃² ≤
+    ``theta_max``), index → (estimated returns [K], Σ w̃²)."""
+    starts = candidate_starts(data, template)
+    vals = dict(enumerate(_many_values(starts, data, normalized)))
+    return starts, {j: v for j, v in vals.items()
+                    if np.all(np.isfinite(v[0])) and (theta_max is None or v[1] <= theta_max)}
+
+
+#: Policies scored at once by :func:`_many_values` (an [n, P] block of log-likelihoods).
+MANY_CHUNK = 256
+
+
+def _many_values(policies: Sequence[Policy], data: ReplayData, normalized: bool) -> list[tuple[np.ndarray, float]]:
+    """:func:`_all_values` of every policy, from one ``[n, P]`` block of log-likelihoods
+    per :data:`MANY_CHUNK` policies (:func:`behaviour_log_likelihoods`: one feature pass
+    for many Boltzmann weights, one matrix product for many tables)."""
+    out: list[tuple[np.ndarray, float]] = []
+    if not policies:
+        return out
+    if data.n_trials == 0:
+        return [(np.full(len(data.batch.sources), np.nan), float("nan")) for _ in policies]
+    log_q, returns = data.log_density, data.batch.returns
+    for start in range(0, len(policies), MANY_CHUNK):
+        block = behaviour_log_likelihoods(data.batch, list(policies[start:start + MANY_CHUNK])) - log_q[:, None]
+        for j in range(block.shape[1]):
+            sums = WeightSums.from_log_weights(block[:, j], returns)
+            if sums.degenerate:
+                out.append((np.full(len(data.batch.sources), np.nan), float("nan")))
+            else:
+                out.append((sums.normalized() if normalized else sums.unnormalized(), float(sums.sum_sq_normalized())))
+    return out
+
+
+def pushed_bound(bounds: Sequence[Bound], values: Sequence[np.ndarray], sources: Sequence[str]) -> int | None:
+    """The bound that §4.3.1 pushes: ``None`` when some sampled policy's estimates
+    (``values``, one [K] vector each) meet every bound, else the index i of the first
+    bound that no sampled policy meets together with all earlier ones (0 when there
+    are none)."""
+    bounds = tuple(bounds)
+
+    def ok(upto: int) -> bool:
+        return any(_meets(v, bounds[:upto], sources) for v in values)
+
+    if not bounds or ok(len(bounds)):
+        return None
+    return next(i for i in range(len(bounds)) if not ok(i + 1))
+
+
+def feasibility_phase(
+    data: ReplayData, template: Policy, bounds: Sequence[Bound], normalized: bool = True,
+    theta_max: float | None = None,
+) -> int | None:
+    """:func:`pushed_bound` on the store's sampled policies: which bound
+    :func:`bounded_maximize` would push on ``data`` (``None``: none, it maximises)."""
+    _, vals = start_values(data, template, normalized, theta_max)
+    return pushed_bound(bounds, [v for v, _ in vals.values()], data.batch.sources)
 
 
 # --------------------------------------------------------------------------- joint maximisation
@@ -494,7 +620,7 @@ def weighted_sum_maximize(
     """Baseline of fig 4.3: maximise Σ wᵢ Rᵢ (sensitive to reward restructuring)."""
     res = bounded_maximize(data, template, np.asarray(weights, float), bounds, label="maximise weighted sum", **kw)
     return MultiResult(res.policy, res.estimate, "sum", res.bounds, res.phase, res.converged, res.message,
-                       {"weights": list(map(float, weights))})
+                       {**res.details, "weights": list(map(float, weights))})
 
 
 # --------------------------------------------------------------------------- one entry point

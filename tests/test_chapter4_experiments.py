@@ -1,17 +1,19 @@
 """The multiple-objective experiments of thesis chapter 4 (benchmarks/fig4_3_cooperate.py,
 benchmarks/fig4_5_robot.py).
 
-Fig 4.3 follows the benchmark's protocol: per seed, per-source learning runs
-(``F43.per_source_runs``: 40 trials of source 1, then 40 of source 2, on one store);
-the mixture mixes that learned pair; joint and weighted-sum runs each learn on a copy
-of that store (``F43.Job(..., warmup=store)``), 20 and 40 trials of their own.
+Fig 4.3 follows the benchmark, which runs ``isreplay learn`` (``api.learn_in_env``)
+from an empty store for every method: joint and mixture runs learn in phases (source 1
+alone, source 2 alone, 45 + 45 of 150 trials, then their own method), the weighted sum
+has no phases (60 trials). The source phases depend on the seed and the trial count
+only, so the benchmark makes them once per seed (``F43.source_phase_store``) and
+continues a copy for each weight (``F43.Job(..., start=store)``).
 
 Fast tier: the exact facts the figures rest on (the three arms of the cooperate world,
-the weighted-sum switch points, the mixture line), the mixture of the learned pair and
-one weighted-sum learning run; the robot sweep end to end and its claims. Slow tier:
-joint maximisation at 0.5/0.5, the other weighted-sum runs and the robot's bounded
-learning at c = 0.5. Claims not met at the measured
-budgets are ``xfail`` with the figures in the reason.
+the weighted-sum switch points, the mixture line), the mixture of the optima learned in
+the source phases and one weighted-sum learning run; the robot sweep end to end and its
+claims. Slow tier: joint maximisation at 0.5/0.5, the other weighted-sum runs and the
+robot's bounded learning at c = 0.5. Claims not met at the measured budgets are
+``xfail`` with the figures in the reason.
 """
 
 from __future__ import annotations
@@ -88,40 +90,59 @@ def test_claim_helpers():
 
 
 @pytest.fixture(scope="module")
-def warm40(tmp_path_factory):
-    """The per-source runs of seed 0 (40 + 40 trials, ≈ 5 s): the common start of every method."""
-    return F43.per_source_runs(tmp_path_factory.mktemp("warm") / "store", F43.WARMUP, 0, 0.02)
+def phases150(tmp_path_factory):
+    """The source phases of a 150-trial run of seed 0 (45 + 45 trials): the common start
+    of every joint and mixture run of that seed."""
+    return F43.source_phase_store(tmp_path_factory.mktemp("phases") / "store", F43.TRIALS, 0)
 
 
-def test_mixture_of_the_per_source_optima_traces_a_line(warm40):
-    """The mixture method on the learned pair: exactly linear in w, and each end is the
-    per-source optimum (seed 0: (26.15, 0.91) and (0.15, 23.73) exact)."""
+def test_mixture_of_the_per_source_optima_traces_a_line(phases150):
+    """The optima the source phases learned, each chosen on their store (the mixture
+    method's components): their w-mixture is exactly linear in w, each end near its own
+    arm (28)."""
+    from isreplay.api import PolicyChooser, policy_template
+    from isreplay.learn import JOINT_FLOOR
+    from isreplay.store import Store
+
+    store = Store.open(phases150["store"])
+    assert phases150["phases"] == ["source1"] * 45 + ["source2"] * 45
+    template, _ = policy_template("tabular", store.info)
+    data = store.load()
+    optima = [PolicyChooser(store.info, template, maximize=n, floor=JOINT_FLOOR)(data)[0].to_spec()
+              for n in store.info.sources]
     ws = np.linspace(0, 1, 11)
-    rows = F43.mixture_rows(ws, warm40["optima"])
+    rows = F43.mixture_rows(ws, optima)
     assert F43.check_claims(ws, {"mixture": rows})["mixture_straight_line"]["holds"]
-    ends = np.asarray(warm40["optima_exact"])
-    np.testing.assert_allclose(rows[[-1, 0]], ends, atol=1e-9)
-    assert ends[0, 0] > 24 and ends[1, 1] > 22, ends  # each optimum is near its own arm (28)
+    ends = rows[[-1, 0]]
+    assert ends[0, 0] > 24 and ends[1, 1] > 24, ends
 
 
 @pytest.mark.parametrize("w,arm", [(0.5, "lower"), pytest.param(0.1, "right", marks=pytest.mark.slow),
-                                   pytest.param(0.9, "left", marks=pytest.mark.slow)])
-def test_sum_learning_finds_the_right_arm(warm40, w, arm):
-    """Weighted-sum maximisation through the learning loop, 40 trials on the per-source
-    store (≈ 2–6 s each)."""
-    r = F43.run_job(F43.Job("sum", w, F43.SUM_TRIALS, 0, 0.02, warmup=warm40["store"]))
+                                   pytest.param(0.9, "left", marks=[pytest.mark.slow, pytest.mark.xfail(
+                                       reason="measured from an empty store, seed 0: exact (20.92, 20.92) at 60 "
+                                              "trials and (20.93, 20.91) at 120, the lower arm: greedy weighted-sum "
+                                              "learning finds the lower arm first and stays (0.9·21 + 0.1·21 = 21 "
+                                              "against the left arm's 25.2)", strict=False)])])
+def test_sum_learning_finds_the_right_arm(w, arm):
+    """``learn --method sum --weights w,1-w --trials 60`` from an empty store (≈ 5–15 s each)."""
+    r = F43.run_job(F43.Job("sum", w, F43.SUM_TRIALS, 0))
     assert F43.nearest_arm(r["exact"]) == arm, r["exact"]
     assert np.linalg.norm(np.asarray(r["exact"]) - F43.ARMS[arm]) < 10, r["exact"]
 
 
 def test_fig4_3_script_end_to_end(tmp_path):
-    s = F43.main(["--warmup", "4", "--trials", "3", "--sum-trials", "3", "--weights", "0", "1",
+    s = F43.main(["--trials", "8", "--phase-trials", "3", "--sum-trials", "3", "--weights", "0", "1",
                   "--methods", "sum", "mixture", "--seeds", "0", "1", "--workers", "1",
                   "--out", str(tmp_path), "--json"])
     assert (tmp_path / "fig4_3_cooperate.png").stat().st_size > 0
     assert set(s["table"]) == {"sum", "mixture"}
     assert set(s["claims_per_seed"]) == {"0", "1"}
-    assert {r["job"]["trials"] for r in s["runs"]} == {3} and all(r["job"]["warmup"] for r in s["runs"])
+    runs = {r["job"]["method"]: r for r in s["runs"]}
+    assert {r["job"]["trials"] for r in s["runs"] if r["job"]["method"] == "sum"} == {3}
+    assert all(r["job"]["start"] for r in s["runs"] if r["job"]["method"] == "mixture")
+    assert runs["mixture"]["new_trials_by_phase"] == {"mixture": 2}  # 3 + 3 source trials shared, then its own
+    assert runs["sum"]["new_trials_by_phase"] == {"sum": 3}
+    assert s["source_phases"]["0"]["phases"] == ["source1"] * 3 + ["source2"] * 3
 
 
 def test_fig4_5_script_end_to_end(tmp_path):
@@ -160,11 +181,15 @@ def test_fig4_5_claims_are_decided_as_stated():
 
 # --------------------------------------------------------------------------- slow tier
 @pytest.mark.slow
-def test_joint_half_half_reaches_18_on_both_sources(warm40):
-    """Joint maximisation, 20 trials on the per-source store (≈ 30–60 s); seed 0 measured
-    (19.76, 19.30) exact against the mixture's (13.15, 12.32)."""
-    r = F43.run_job(F43.Job("joint", 0.5, F43.TRIALS, 0, 0.02, warmup=warm40["store"]))
-    m = F43.mixture_rows(np.array([0.5]), warm40["optima"])[0]
+@pytest.mark.parametrize("seed", [1, 2])
+def test_joint_half_half_reaches_18_on_both_sources(tmp_path, seed):
+    """``learn --joint --weights 0.5,0.5 --trials 150`` (the source phases, then 60 joint
+    trials; ≈ 1–3 min): ≥ 18 exactly on both sources and better than the mixture method's
+    run on both. Seeds 1 and 2 measured (20.16, 18.98) and (18.81, 19.37); issue 13's
+    must-show over seeds 0–4 is tests/test_learn_phases.py's slow test."""
+    start = F43.source_phase_store(tmp_path / "phases", F43.TRIALS, seed)["store"]
+    r = F43.run_job(F43.Job("joint", 0.5, F43.TRIALS, seed, start=start))
+    m = F43.run_job(F43.Job("mixture", 0.5, F43.TRIALS, seed, start=start))["exact"]
     assert min(r["exact"]) >= 18, r["exact"]
     assert all(a > b for a, b in zip(r["exact"], m)), (r["exact"], m)
 

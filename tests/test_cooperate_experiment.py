@@ -1,7 +1,8 @@
-"""Thesis fig 4.3 through the benchmark's protocol (benchmarks/fig4_3_cooperate.py):
-per-source learning runs first (step 1 of the mixture and joint methods), then each
-method's own learning run on a copy of that store; learned policies judged exactly.
-Joint maximisation at 0.5/0.5 is tested in tests/test_chapter4_experiments.py."""
+"""Thesis fig 4.3 through the benchmark (benchmarks/fig4_3_cooperate.py), which runs
+``isreplay learn`` from an empty store for every method: the joint and mixture runs'
+source phases (step 1 of both methods) come first, shared per seed; learned policies
+are judged exactly. Joint maximisation at 0.5/0.5 is tested in
+tests/test_chapter4_experiments.py and tests/test_learn_phases.py."""
 
 from __future__ import annotations
 
@@ -18,32 +19,31 @@ import fig4_3_cooperate as F43  # noqa: E402
 
 
 def test_mixture_of_the_learned_pair_is_a_straight_line(tmp_path):
-    warm = F43.per_source_runs(tmp_path / "warm", 8, 0, 0.02)
+    """The mixture method's runs (8 trials: 3 + 3 source trials, shared, then 2) at
+    w = 0, 0.5 and 1: their components are the per-source optima chosen on each run's
+    store; the w-mixture of one pair is exactly linear in w."""
+    start = F43.source_phase_store(tmp_path / "phases", 8, 0, phase_trials=3)["store"]
+    runs = [F43.run_job(F43.Job("mixture", w, 8, 0, phase_trials=3, start=start)) for w in (0.0, 0.5, 1.0)]
+    assert all(r["final_policy"]["class"] == "mixture" for r in runs)
+    pair = runs[1]["final_policy"]["components"]
     ws = np.linspace(0, 1, 11)
-    rows = F43.mixture_rows(ws, warm["optima"])
-    ends = np.asarray(warm["optima_exact"])
+    rows = F43.mixture_rows(ws, pair)
+    ends = F43.mixture_rows(np.array([1.0, 0.0]), pair)
     np.testing.assert_allclose(rows, ws[:, None] * ends[0] + (1 - ws[:, None]) * ends[1], atol=1e-9)
     assert F43.check_claims(ws, {"mixture": rows})["mixture_straight_line"]["holds"]
-
-
-@pytest.fixture(scope="module")
-def warm40(tmp_path_factory):
-    return F43.per_source_runs(tmp_path_factory.mktemp("warm") / "store", F43.WARMUP, 0, 0.02)
+    np.testing.assert_allclose(runs[1]["exact"], F43.mixture_rows(np.array([0.5]), pair)[0], atol=1e-9)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("w,arm", [
-    (0.2, "right"), (0.3, "lower"),
-    pytest.param(0.7, "lower", marks=pytest.mark.xfail(
-        reason="measured exact (24.46, 5.84), the left arm, on the seed-0 store since commit 363b7fe (the direction "
-               "projection vectorised: the same projection up to rounding, which moves this borderline run; before it "
-               "the run learned the lower arm); at w = 0.7 the lower arm is worth 21.0 against the left arm's 19.6",
-        strict=False)),
-    (0.8, "left"),
+    (0.2, "right"), (0.3, "lower"), (0.7, "lower"),
+    pytest.param(0.8, "left", marks=pytest.mark.xfail(
+        reason="measured from an empty store, seed 0: exact (20.93, 20.93) at 60 trials and (20.93, 20.93) at 120, "
+               "the lower arm: greedy weighted-sum learning finds it first and stays (at w = 0.8 it is worth 21.0 "
+               "against the left arm's 22.4)", strict=False)),
 ])
-def test_sum_learning_switches_arms_at_a_quarter_and_three_quarters(warm40, w, arm):
-    """40 weighted-sum trials on the seed-0 per-source store (≈ 2–6 s each). With 20 the
-    run at w = 0.3 ends at exact (9.14, 23.56), nearer the right arm: the store then holds
-    too few lower-arm trials for the estimate to prefer it (see the benchmark's docstring)."""
-    r = F43.run_job(F43.Job("sum", w, F43.SUM_TRIALS, 0, 0.02, warmup=warm40["store"]))
+def test_sum_learning_switches_arms_at_a_quarter_and_three_quarters(w, arm):
+    """``learn --method sum --weights w,1-w --trials 60`` from an empty store, seed 0
+    (≈ 5–15 s each)."""
+    r = F43.run_job(F43.Job("sum", w, F43.SUM_TRIALS, 0))
     assert F43.nearest_arm(r["exact"]) == arm, r["exact"]

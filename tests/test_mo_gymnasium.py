@@ -91,6 +91,25 @@ def test_cli_simulate_names_the_sources_and_records_the_grid(capsys, tmp_path):
     assert code == 0 and "sources    treasure, time" in out
 
 
+def test_cli_grid_box_keeps_the_coordinates_for_linear_features(capsys, tmp_path):
+    """`--grid box` keeps the continuous reading: store.json holds the world's Box, a
+    Boltzmann policy over linear features runs and is estimated on it, and a tabular
+    policy is refused there (it needs the discrete reading)."""
+    pol = write(tmp_path / "lin.json", {"class": "boltzmann", "weights": [0.0] * 9, "features": "linear:2:4"})
+    store = tmp_path / "box"
+    code, out, err = run(capsys, "simulate", DST, "--grid", "box", "--policy", pol, "--trials", "4",
+                         "--store", store, "--seed", "0")
+    assert code == 0, err
+    info = json.loads((store / "store.json").read_text())
+    assert info["observation_space"] == {"type": "box", "shape": [2], "low": [0.0, 0.0], "high": [11.0, 11.0]}
+    code, out, err = run(capsys, "estimate", store, "--target", pol, "--json")
+    assert code == 0 and json.loads(out)["sources"]["time"]["value"] is not None
+    # the discrete reading does not join the box store
+    tab = write(tmp_path / "tab.json", dive_policy(9))
+    code, _, err = run(capsys, "simulate", DST, "--policy", tab, "--trials", "1", "--store", store, "--seed", "9")
+    assert code == 1 and "observation space differs" in err
+
+
 def test_cli_estimate_on_deep_sea_treasure(capsys, dst_store):
     store, root = dst_store
     code, out, err = run(capsys, "estimate", store, "--target", root / "d9.json", "--json")

@@ -187,12 +187,14 @@ def _gym_make(env_id: str, label: str, kwargs: dict[str, Any]) -> gymnasium.Env:
     """``gymnasium.make(env_id, **kwargs)`` with its errors as one-line :class:`WorldError`\\ s.
 
     Gymnasium's own message is kept: a deprecated id says which version replaces it.
-    Warnings raised while making are shown only when the world is made.
+    Warnings raised while making are shown only when the world is made. Gymnasium's
+    passive environment checker is off (as ``mo_gymnasium.make`` has it): it warns on
+    every vector reward, and isreplay checks what it stores itself.
     """
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            env = gymnasium.make(env_id, **kwargs)
+            env = gymnasium.make(env_id, **{"disable_env_checker": True, **kwargs})
         except gymnasium.error.DeprecatedEnv as e:
             raise WorldError(f"world {label!r}: {e}") from None
         except gymnasium.error.UnregisteredEnv as e:

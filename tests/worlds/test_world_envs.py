@@ -43,6 +43,7 @@ EXPECTED_SOURCES = {
     "isreplay/LoadUnload-v0": ("deliveries",),
     "isreplay/BlindLoadUnload-v0": ("deliveries",),
     "isreplay/Cooperate-v0": ("source1", "source2"),
+    "isreplay/Tiger-v0": ("reward",),
 }
 EXPECTED_HORIZON = {
     "isreplay/LeftRight-v0": 100,
@@ -50,6 +51,7 @@ EXPECTED_HORIZON = {
     "isreplay/LoadUnload-v0": 100,
     "isreplay/BlindLoadUnload-v0": 100,
     "isreplay/Cooperate-v0": 20,
+    "isreplay/Tiger-v0": 10,
 }
 
 

@@ -1,0 +1,63 @@
+"""The helpers of benchmarks/gym_worlds.py: its vectorised CartPole, its tiger reference
+values, and one run of each learner through the CLI's path (issue 13)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from isreplay import api
+from isreplay.cli import main
+from isreplay.policies import BoltzmannPolicy
+from isreplay.worlds import finite_model, make_env
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import gym_worlds as G  # noqa: E402
+
+pytestmark = pytest.mark.filterwarnings("ignore::UserWarning", "ignore::DeprecationWarning")
+
+
+def test_vectorised_cartpole_reproduces_env_step():
+    G.check_cartpole_simulator(n=5, seed=3)
+
+
+def test_vectorised_cartpole_agrees_with_evaluate():
+    """The judge of the CartPole rows: its mean return agrees with `evaluate` (env.step)."""
+    policy = BoltzmannPolicy([0.0, 0.0, 0.0, -0.5, 0.0], "linear:4:2")
+    ret, _ = G.cartpole_returns(policy, 4000, seed=0)
+    mc = api.evaluate_in_env("CartPole-v1", policy, 1000, seed=1)["sources"]["reward"]
+    se = np.hypot(ret.std() / np.sqrt(len(ret)), mc["stderr"])
+    assert abs(ret.mean() - mc["value"]) <= 3 * se, (ret.mean(), mc)
+
+
+def test_cartpole_learn_with_linear_features(tmp_path, capsys):
+    """`learn CartPole-v1 --policy-class boltzmann --features linear` runs and writes its policy."""
+    out = tmp_path / "p.json"
+    with pytest.raises(SystemExit) as exc:
+        main(["learn", "CartPole-v1", "--store", str(tmp_path / "s"), "--policy-class", "boltzmann",
+              "--features", "linear", "--trials", "4", "--seed", "0", "--out", str(out)])
+    assert exc.value.code == 0, capsys.readouterr()
+    spec = json.loads(out.read_text())
+    assert spec["features"] == "linear:4:2"
+
+
+def test_tiger_references():
+    model = finite_model(make_env("isreplay/Tiger-v0"))
+    assert G.best_controller(model, 1, 3)["value"] == pytest.approx(-10.0, abs=1e-3)  # softmax: a limit
+    a = np.zeros((3, 1, 3))
+    a[:, :, 0] = 1.0
+    assert G.controller_value(model, a, np.ones((3, 1, 1)), np.ones(1)) == pytest.approx(-10.0)
+    # FrozenLake's fully observed optimum over its 100 steps bounds the best table (0.74)
+    fl = finite_model(make_env("FrozenLake-v1"))
+    assert 0.74 <= G.finite_horizon_optimum(fl) <= 0.83
+
+
+@pytest.mark.parametrize("method", ["isreplay", "reinforce", "q-learning"])
+def test_run_job_judges_each_budget(method):
+    r = G.run_job(G.Job("tiger", method, 0, (3, 6)))
+    assert set(r["judged"]) == {3, 6} and len(r["returns"]) == 6
+    assert all(np.isfinite(v) for v in r["judged"].values())
