@@ -685,6 +685,7 @@ def learn_in_env(
     external_memory: int | None = None,
     out: str | Path | None = None,
     progress=None,
+    grid: str = "discrete",
     floor: float | None = None,
     constraints: Sequence[str] = (),
     method: str | None = None,
@@ -723,7 +724,7 @@ def learn_in_env(
     check_seed(seed, n_trials, SEED_STRIDE)
     if out is not None:
         check_out_path(out)  # before the first trial, not after the last
-    env = make_env(env_id, env_kwargs, external_memory=external_memory)
+    env = make_env(env_id, env_kwargs, external_memory=external_memory, grid=grid)
     info = store_info_for_env(env, env_id, env_kwargs, external_memory)
     template, sampler = policy_template(policy_class, info, memory_states, features)  # checked before any store is made
     chooser = PolicyChooser(info, template, maximize=maximize, theta=theta, normalized=normalized, floor=floor,
