@@ -40,6 +40,20 @@ Claims checked (exact returns of the learned policies):
 * joint maximisation at 0.5/0.5 reaches ≥ 18 on both sources and beats the 0.5/0.5
   mixture on both (issue 13's must-show: on at least 4 of seeds 0–4).
 
+Measured (seeds 0–4, w = 0.5): joint (19.85, 17.83), (20.16, 18.98), (19.57, 19.57),
+(20.03, 19.29), (19.80, 19.63): ≥ 18 on both on 4 of 5; mixture about (13.6, 13.3); sum
+the lower arm. Seed 0 over every weight: the mixture is a line (largest residual 0.67),
+but the sum does **not** switch at 0.25 and 0.75 from an empty store: it learns the
+lower arm first and stays there at w = 0 and at 0.3–0.9 (right arm at 0.1–0.2, left
+at 1; 120 trials change nothing), where the old protocol (per-source runs first, then
+the sum on that store) switched as the thesis says.
+
+Cost: source phases 3–5 s per seed (90 trials); a joint run's 60 joint trials 75–140 s
+(about 2 s a trial); a mixture run 5 s, a sum run 1–2 s. ``--methods joint mixture sum
+--weights 0.5 --seeds 0 1 2 3 4`` took 264 s on two processes, ``--methods mixture sum``
+over the 11 weights of seed 0 41 s; the default (every weight, every method) about 10
+minutes a seed.
+
 The arm of a learned weighted-sum policy is the pure strategy its exact returns are
 nearest to. With several ``--seeds`` the table and the claims are of the mean over
 seeds; the claims are also checked seed by seed (``claims_per_seed`` in the JSON).

@@ -641,7 +641,10 @@ def learn_phased(
     phase (:attr:`Iteration.phase`). The result's ``best`` is the last phase's final
     choice, made on the final store (:func:`learn`); ``until_stable`` applies to the
     last phase only. ``options`` go to :func:`learn` (``source``, ``choose`` and
-    ``flat_sources`` come from each phase).
+    ``flat_sources`` come from each phase). A chooser with an ``explore_below``
+    attribute (:class:`isreplay.api.PolicyChooser`, which draws random policies while
+    the source it drives is flat) is told the phase's end, so it explores in the loop
+    only and never for the final choice.
 
     Each phase is one :func:`learn` call, holding the store's lock for that phase; a
     second run that takes the lock between two phases stops this one with

@@ -185,7 +185,7 @@ def test_fig4_5_claims_are_decided_as_stated():
 def test_joint_half_half_reaches_18_on_both_sources(tmp_path, seed):
     """``learn --joint --weights 0.5,0.5 --trials 150`` (the source phases, then 60 joint
     trials; ≈ 1–3 min): ≥ 18 exactly on both sources and better than the mixture method's
-    run on both. Seeds 1 and 2 measured (20.16, 18.98) and (18.81, 19.37); issue 13's
+    run on both. Seeds 1 and 2 measured (20.16, 18.98) and (19.57, 19.57); issue 13's
     must-show over seeds 0–4 is tests/test_learn_phases.py's slow test."""
     start = F43.source_phase_store(tmp_path / "phases", F43.TRIALS, seed)["store"]
     r = F43.run_job(F43.Job("joint", 0.5, F43.TRIALS, seed, start=start))
@@ -197,7 +197,9 @@ def test_joint_half_half_reaches_18_on_both_sources(tmp_path, seed):
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
     "issue 13's must-show, not met by learn as of commit 4e697d3 (measured, seed 0, 300 trials from an empty store, "
-    "10,000 MC trials): the policy learned under collisions>=-0.5 has 0.120 collisions and goal 0.077 "
+    "10,000 MC trials): the policy learned under collisions>=-0.5 has 0.120 collisions and goal 0.077; with the "
+    "phased loop (push collisions, then bounded; |w| <= 20) 0.362 collisions and goal 0.000: every stored policy that "
+    "meets the bound sits on a goal plateau (estimate ~1e-100) "
     "(target: collisions <= 0.65 and goal >= 3.0)"))
 def test_robot_learn_meets_the_bound_with_goal():
     """``learn --maximize goal --constraint 'collisions>=-0.5' --trials 300`` on seed 0

@@ -280,7 +280,7 @@ def test_joint_from_an_empty_store_reaches_18_on_both_sources_on_4_of_5_seeds(tm
     """Issue 13's must-show: ``learn isreplay/Cooperate-v0 --policy-class tabular --joint
     --weights 0.5,0.5 --trials 150`` from an empty store reaches, exactly, ≥ 18 on both
     sources for at least 4 of seeds 0–4 (≈ 2–5 min a seed). Measured: (19.85, 17.83),
-    (20.16, 18.98), (18.81, 19.37), (20.03, 19.29), (19.80, 19.63)."""
+    (20.16, 18.98), (19.57, 19.57), (20.03, 19.29), (19.80, 19.63)."""
     from isreplay.policies import load_policy
 
     model = finite_model(make_env(COOP))
@@ -309,3 +309,13 @@ def test_joint_learning_explores_with_the_joint_floor_by_default(tmp_path):
     res, _ = learn_in_env(COOP, tmp_path / "t", "tabular", 5, method="joint", weights=[0.5, 0.5], seed=0,
                           phase_trials=2, floor=1e-3)
     assert min(it.policy.params.min() for it in res.iterations if it.estimate is not None) < 0.01
+
+
+def test_joint_learning_under_a_constraint_bounds_each_source_phase(tmp_path):
+    """--joint with --constraint: each source alone is itself bounded maximisation
+    (§4.3.1: it pushes the constraint first where no stored policy meets it)."""
+    res, sources = learn_in_env(COOP, tmp_path / "s", "tabular", 8, method="joint", weights=[0.5, 0.5], seed=1,
+                                phase_trials=3, constraints=["source2>=30"], floor=1e-3)
+    phases = [it.phase for it in res.iterations]
+    assert phases[:6] == ["push source2"] * 6 and phases[6:] == ["joint"] * 2  # 30 is out of reach: always pushed
+    assert res.to_dict(sources)["phase_spans"][0] == {"phase": "push source2", "first_trial": 1, "last_trial": 6}
