@@ -34,8 +34,16 @@ judged value against the budget, and the trials' returns per block) and
 ``gym_worlds.json`` under ``--out``. A run not made says why in the table (e.g.
 ``--max-isreplay-trials``: isreplay's cost grows with the store, O(n) per trial).
 
+Cost. isreplay's ``learn`` costs O(n) per trial on a store of n trials, so O(n²) for a
+run; the other learners are linear. On this project's shared 2-core machine, one
+isreplay run to 1,000 episodes took 114 s on FrozenLake and 348 s on the tiger (seed
+0); to 300 episodes 50-60 s (FrozenLake), 90-210 s (Taxi), 115-160 s (CartPole).
+Runs can be split and their tables joined with ``--merge``.
+
     python benchmarks/gym_worlds.py --quick                 # budgets 100, 300; 2 seeds
-    python benchmarks/gym_worlds.py --seeds 0 1 2 --worlds tiger frozenlake
+    python benchmarks/gym_worlds.py --seeds 0 1 2 --max-isreplay-trials taxi=300 cartpole=300
+    python benchmarks/gym_worlds.py --worlds tiger --methods isreplay --seeds 3 --merge out/gym_worlds.json
+    python benchmarks/gym_worlds.py --table-only --merge a/gym_worlds.json b/gym_worlds.json
 """
 
 from __future__ import annotations
@@ -274,12 +282,14 @@ def block_means(returns, block: int) -> list[float]:
     return [float(r[i:i + block].mean()) for i in range(0, len(r) - block + 1, block)]
 
 
-def summarise(results: list[dict], jobs_skipped: list[tuple[str, str, int, str]], budgets, refs) -> list[list]:
+def summarise(results: list[dict], jobs_skipped: list[tuple[str, str, int, str]], budgets, refs,
+              shown: list[str]) -> list[list]:
     rows = []
     by = {}
     for r in results:
         by.setdefault((r["world"], r["method"]), []).append(r)
-    for key, world in worlds().items():
+    for key in shown:
+        world = worlds()[key]
         for method in world.methods:
             runs = by.get((key, method), [])
             for n in budgets:
@@ -340,6 +350,33 @@ def plot(results: list[dict], budgets, path: Path, lines: dict[str, list[tuple[f
     return path
 
 
+def merge_runs(results, skipped, budgets, seeds, shown, files):
+    """This run's results joined with those of earlier gym_worlds.json ``files`` (this
+    run's world/method/seed runs replace theirs); budgets, seeds and worlds are unions."""
+    import json
+
+    mine = {(r["world"], r["method"], r["seed"]) for r in results}
+    results, skipped = list(results), list(skipped)
+    budgets, seeds, shown = set(budgets), set(seeds), list(shown)
+    for f in files:
+        d = json.loads(Path(f).read_text())
+        for r in d["results"]:
+            if (r["world"], r["method"], r["seed"]) in mine:
+                continue
+            r["judged"] = {int(k): v for k, v in r["judged"].items()}
+            r["seconds"] = {int(k): v for k, v in r["seconds"].items()}
+            results.append(r)
+            seeds.add(r["seed"])
+            budgets |= set(r["judged"])
+            if r["world"] not in shown:
+                shown.append(r["world"])
+        skipped += [tuple(x) for x in d.get("skipped", [])]
+    done = {(r["world"], r["method"], n) for r in results for n in r["judged"]}
+    skipped = list(dict.fromkeys(x for x in skipped if (x[0], x[1], x[2]) not in done))
+    order = list(worlds())
+    return results, skipped, tuple(sorted(budgets)), sorted(seeds), sorted(shown, key=order.index)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="budgets 100 and 300, seeds 0 and 1")
@@ -347,8 +384,13 @@ def main(argv=None) -> int:
     p.add_argument("--budgets", type=int, nargs="+", default=None, help="episode budgets (default 100 300 1000)")
     p.add_argument("--worlds", nargs="+", choices=list(worlds()), default=list(worlds()))
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
-    p.add_argument("--max-isreplay-trials", type=int, default=None,
-                   help="budgets above this are not run for isreplay (its cost grows with the store); default: all")
+    p.add_argument("--max-isreplay-trials", nargs="+", default=None, metavar="[WORLD=]N",
+                   help="budgets above N are not run for isreplay (its cost grows with the store), in every world "
+                   "or in the WORLD named (e.g. taxi=300 cartpole=300); default: all")
+    p.add_argument("--merge", type=Path, nargs="+", default=(), metavar="JSON",
+                   help="gym_worlds.json files of earlier runs: their runs join this one's in the table, plot and "
+                   "JSON (a world/method/seed run here replaces theirs)")
+    p.add_argument("--table-only", action="store_true", help="run nothing: the table of the --merge files")
     p.add_argument("--restarts", type=int, default=None, help="restarts of the tiger's best-controller search "
                    "(default 200; --quick 60)")
     p.add_argument("--workers", type=int, default=H.MAX_WORKERS)
@@ -356,6 +398,12 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     budgets = tuple(sorted(a.budgets or (QUICK_BUDGETS if a.quick else BUDGETS)))
     seeds = a.seeds if a.seeds is not None else ([0, 1] if a.quick else [0, 1, 2])
+    caps = {}
+    for item in a.max_isreplay_trials or ():
+        key, _, n = item.rpartition("=")
+        if key and key not in worlds():
+            p.error(f"--max-isreplay-trials: unknown world {key!r} (one of {', '.join(worlds())})")
+        caps[key or "*"] = int(n)
     jobs, skipped = [], []
     for key in a.worlds:
         world = worlds()[key]
@@ -363,11 +411,12 @@ def main(argv=None) -> int:
             if method not in a.methods:
                 continue
             bs = budgets
-            if method == "isreplay" and a.max_isreplay_trials is not None:
-                bs = tuple(n for n in budgets if n <= a.max_isreplay_trials)
-                skipped += [(key, method, n, f"--max-isreplay-trials {a.max_isreplay_trials}: cost O(n) per trial")
+            cap = caps.get(key, caps.get("*"))
+            if method == "isreplay" and cap is not None:
+                bs = tuple(n for n in budgets if n <= cap)
+                skipped += [(key, method, n, f"--max-isreplay-trials {cap}: cost grows with the store")
                             for n in budgets if n not in bs]
-            if bs:
+            if bs and not a.table_only:
                 jobs += [Job(key, method, s, bs) for s in seeds]
     jobs.sort(key=lambda j: -(max(j.budgets) * (3 if j.method == "isreplay" else 1)))  # longest first
     t0 = time.perf_counter()
@@ -378,10 +427,14 @@ def main(argv=None) -> int:
             results.append(r)
             print(f"  {r['world']:<10} {r['method']:<10} seed {r['seed']}: "
                   + ", ".join(f"{n}: {v:.3f} ({r['seconds'][n]:.0f} s)" for n, v in r["judged"].items()), flush=True)
+    if a.table_only:
+        skipped, budgets, seeds = [], (), []
+    results, skipped, budgets, seeds, shown = merge_runs(results, skipped, budgets, seeds,
+                                                         [] if a.table_only else a.worlds, a.merge)
     refs, lines = {}, {}
     from isreplay.worlds import finite_model, make_env
 
-    for key in a.worlds:
+    for key in shown:
         world = worlds()[key]
         if key == "tiger":
             model = finite_model(make_env(world.env_id))
@@ -398,11 +451,11 @@ def main(argv=None) -> int:
             lines[key] = [(best, "optimum")]
         else:
             refs[key] = "optimum 500"
-    rows = summarise(results, skipped, budgets, refs)
+    rows = summarise(results, skipped, budgets, refs, shown)
     H.print_table(["world", "method", "episodes", "judged", "range", "wall s"], rows,
                   title=f"Judged value of the learned policy (exact; CartPole: {MC_TRIALS} trials), seeds {seeds}")
     print("Learning curves (mean over seeds of the trials' returns per block of episodes):")
-    for key in a.worlds:
+    for key in shown:
         for method in worlds()[key].methods:
             runs = [r for r in results if r["world"] == key and r["method"] == method]
             if runs:

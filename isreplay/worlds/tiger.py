@@ -83,8 +83,10 @@ class TigerEnv(FiniteWorldEnv):
     open a door: +10 if the tiger is behind the other one, −100 if it is behind this
     one. Opening either door hides the tiger again at random. Over ``horizon`` = 10
     actions, always listening earns exactly −10; no reactive policy earns more,
-    because opening on one growl loses 6.5 on average. A controller with two memory
-    states that opens after two agreeing growls earns about −2.
+    because opening on one growl loses 6.5 on average. The best controller with two
+    memory states earns −1.757 (found by many restarts of an exact optimisation,
+    ``benchmarks/gym_worlds.py``): it remembers whether the last growl came from the
+    left and opens the other door, with some probability, after growls that agree.
 
     ## Action Space
     ``Discrete(3)``: 0 = listen, 1 = open the left door, 2 = open the right door.
