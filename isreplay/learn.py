@@ -460,6 +460,18 @@ def learn(
         data = store.load()
         inc = IncrementalReplay(data)
         sampled = SampledEstimates(source, normalized)
+
+        def greedy_search(d: ReplayData):
+            """The greedy search on ``d`` from the best sampled start, and the sampled estimates."""
+            cands = [j for j, p in enumerate(d.policies) if p is not None and type(p) is type(template)
+                     and p.n_params == template.n_params]
+            values = sampled.refresh(d, cands)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ConvergenceWarning)
+                res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max,
+                                      sampled_values=values, floor=floor, ftol=search_tol)
+            return res, values
+
         result = LearnResult(n_trials=data.n_trials)
         first = data.n_trials
         history: list[float] = []
@@ -484,13 +496,7 @@ def learn(
                     result.best, result.best_estimate = policy, est
                 else:
                     d = inc.data
-                    cands = [j for j, p in enumerate(d.policies) if p is not None and type(p) is type(template)
-                             and p.n_params == template.n_params]
-                    values = sampled.refresh(d, cands)
-                    with warnings.catch_warnings():
-                        warnings.simplefilter("ignore", ConvergenceWarning)
-                        res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max,
-                                              sampled_values=values, floor=floor, ftol=search_tol)
+                    res, _ = greedy_search(d)
                     policy, conv = res.policy, res.converged
                     s = res.estimate.sources[d.batch.sources[source]]
                     est, ssq = s.value, s.sum_sq_weights
@@ -522,13 +528,7 @@ def learn(
             if choose is not None:
                 result.best, result.best_estimate, _, _ = choose(d)
                 return result
-            cands = [j for j, p in enumerate(d.policies) if p is not None and type(p) is type(template)
-                     and p.n_params == template.n_params]
-            values = sampled.refresh(d, cands)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", ConvergenceWarning)
-                res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max,
-                                      floor=floor, ftol=search_tol, sampled_values=values)
+            res, values = greedy_search(d)
             s = res.estimate.sources[d.batch.sources[source]]
             if final_pessimism is None:
                 result.best, result.best_estimate = res.policy, s.value
