@@ -355,22 +355,23 @@ def merge_runs(results, skipped, budgets, seeds, shown, files):
     run's world/method/seed runs replace theirs); budgets, seeds and worlds are unions."""
     import json
 
-    mine = {(r["world"], r["method"], r["seed"]) for r in results}
-    results, skipped = list(results), list(skipped)
+    runs: dict[tuple, dict] = {}
+    skipped = list(skipped)
     budgets, seeds, shown = set(budgets), set(seeds), list(shown)
-    for f in files:
+    for f in files:  # a later file's run replaces an earlier one's
         d = json.loads(Path(f).read_text())
         for r in d["results"]:
-            if (r["world"], r["method"], r["seed"]) in mine:
-                continue
             r["judged"] = {int(k): v for k, v in r["judged"].items()}
             r["seconds"] = {int(k): v for k, v in r["seconds"].items()}
-            results.append(r)
-            seeds.add(r["seed"])
-            budgets |= set(r["judged"])
-            if r["world"] not in shown:
-                shown.append(r["world"])
+            runs[(r["world"], r["method"], r["seed"])] = r
         skipped += [tuple(x) for x in d.get("skipped", [])]
+    runs.update({(r["world"], r["method"], r["seed"]): r for r in results})
+    results = list(runs.values())
+    for r in results:
+        seeds.add(r["seed"])
+        budgets |= set(r["judged"])
+        if r["world"] not in shown:
+            shown.append(r["world"])
     done = {(r["world"], r["method"], n) for r in results for n in r["judged"]}
     skipped = list(dict.fromkeys(x for x in skipped if (x[0], x[1], x[2]) not in done))
     order = list(worlds())

@@ -61,3 +61,18 @@ def test_run_job_judges_each_budget(method):
     r = G.run_job(G.Job("tiger", method, 0, (3, 6)))
     assert set(r["judged"]) == {3, 6} and len(r["returns"]) == 6
     assert all(np.isfinite(v) for v in r["judged"].values())
+
+
+def test_merge_runs_replaces_and_joins(tmp_path):
+    def run(world, method, seed, judged):
+        return {"world": world, "method": method, "seed": seed, "judged": judged, "seconds": judged, "returns": [0.0]}
+
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps({"results": [run("tiger", "isreplay", 0, {"100": 1.0}), run("tiger", "isreplay", 1, {"100": 2.0})],
+                             "skipped": [["tiger", "isreplay", 1000, "capped"]]}))
+    b.write_text(json.dumps({"results": [run("tiger", "isreplay", 0, {"100": 3.0, "1000": 4.0})], "skipped": []}))
+    results, skipped, budgets, seeds, shown = G.merge_runs([run("taxi", "q-learning", 0, {300: 5.0})], [], (300,), [0],
+                                                          ["taxi"], [a, b])
+    by = {(r["world"], r["seed"]): r["judged"] for r in results}
+    assert by == {("tiger", 0): {100: 3.0, 1000: 4.0}, ("tiger", 1): {100: 2.0}, ("taxi", 0): {300: 5.0}}
+    assert skipped == [] and budgets == (100, 300, 1000) and seeds == [0, 1] and shown == ["taxi", "tiger"]
