@@ -14,7 +14,11 @@ on the target: :func:`mixture_log_density` computes them once and
 
 Sums over trials are kept as :class:`WeightSums`, a chunk's largest log-weight and
 the sums scaled by it, which combine associatively across chunks (streaming, or a
-cluster's partial results) without changing the math.
+cluster's partial results) without changing the math; :class:`GradSums` does the same
+for the gradient of the estimate. A part of a store (one trial file) gives exact partial
+sums when its :class:`ReplayData` carries the whole store's policy multiplicities
+(``mixture_counts``): :meth:`MixtureEstimator.weight_sums` and :func:`grad_sums` of the
+parts, combined, equal those of the whole.
 """
 
 from __future__ import annotations
@@ -208,7 +212,12 @@ class ReplayData:
       logged_logp: ``[n]`` Σ_t of the logged behaviour log-probabilities of each trial
         (``nan`` where not logged), or ``None``.
       policy_ids: optional names of the policies (e.g. the store's ``policy_id``).
-      trial_ids: optional names of the trials.
+      trial_ids: optional names of the trials (a sequence of ``str``; a store's load
+        gives a :class:`~isreplay.data.TrialIds`, one Arrow array).
+      mixture_counts: optional ``[P]`` number of trials each policy produced in the
+        whole mixture, when these trials are a part of it (one file of a store): the
+        denominators p̄(hⁱ) are then the whole mixture's, so the partial sums of the
+        parts combine into the whole's. Default: counted from ``policy_index``.
     """
 
     batch: TrialBatch
@@ -218,6 +227,7 @@ class ReplayData:
     policy_ids: Sequence[str] | None = None
     trial_ids: Sequence[str] | None = None
     chunk_policies: int | None = None
+    mixture_counts: np.ndarray | None = None
     _log_density: np.ndarray | None = field(default=None, repr=False)
     _returns_ok: bool = field(default=False, repr=False)
 
@@ -235,6 +245,20 @@ class ReplayData:
                 i = int(np.argmax(bad))
                 raise EstimationError(
                     f"trial {i} has a behaviour policy with no spec and no logged log-probabilities"
+                )
+        if self.mixture_counts is not None:
+            c = np.asarray(self.mixture_counts)
+            if c.shape != (len(self.policies),) or c.dtype.kind not in "iu" or (c < 0).any():
+                raise EstimationError(
+                    f"mixture_counts must be {len(self.policies)} non-negative integers (one per policy), "
+                    f"got {c.dtype} {list(c.shape)}"
+                )
+            self.mixture_counts = c.astype(np.int64)
+            own = np.bincount(self.policy_index, minlength=len(self.policies))
+            if (own > self.mixture_counts).any():
+                j = int(np.argmax(own > self.mixture_counts))
+                raise EstimationError(
+                    f"policy {j} has {int(own[j])} trial(s) here but mixture_counts gives it {int(self.mixture_counts[j])}"
                 )
 
     @property
@@ -298,6 +322,9 @@ class ReplayData:
         and its first trial file) is not a behaviour policy: it enters neither the
         mixture denominators nor the support check.
         """
+        if self.mixture_counts is not None:
+            spec_known = np.array([p is not None for p in self.policies], dtype=bool)
+            return np.flatnonzero((self.mixture_counts > 0) & spec_known)
         return np.unique(self.policy_index[~self.propensity_trials])
 
     @cached_property
@@ -326,14 +353,28 @@ def behaviour_log_likelihoods(batch: TrialBatch, policies: Sequence[Policy]) -> 
     return out
 
 
+def mixture_multiplicities(data: ReplayData) -> tuple[np.ndarray, np.ndarray]:
+    """``(used, counts)``: the distinct spec'd behaviour policies of the mixture and how
+    many trials each produced (thesis §2.5: p̄ weighs πʲ by its share c_j / n), from
+    ``data.mixture_counts`` when given (a part of a larger mixture), else from the trials.
+    K distinct policies make every trial's denominator a sum of K terms, whatever n."""
+    if data.mixture_counts is not None:
+        used = data.behaviour_indices
+        return used, data.mixture_counts[used]
+    return np.unique(data.policy_index[~data.propensity_trials], return_counts=True)
+
+
 def compute_log_density(data: ReplayData) -> np.ndarray:
-    """The target-independent denominators of :attr:`ReplayData.log_density`."""
+    """The target-independent denominators of :attr:`ReplayData.log_density`:
+    log p̄(hⁱ) = logsumexp_j [log A(hⁱ, πʲ) + log c_j] − log n over the K distinct
+    behaviour policies with their multiplicities c_j (O(K) per trial, never O(n))."""
     n = data.n_trials
     out = np.full(n, -np.inf)
     prop = data.propensity_trials
     spec_trials = np.flatnonzero(~prop)
     if len(spec_trials):
-        used, counts = np.unique(data.policy_index[spec_trials], return_counts=True)
+        used, counts = mixture_multiplicities(data)
+        n_mixture = len(spec_trials) if data.mixture_counts is None else int(counts.sum())
         sub = data.batch if len(spec_trials) == n else data.batch.subset(spec_trials)
         acc = np.full(len(spec_trials), -np.inf)
         log_c = np.log(counts.astype(float))
@@ -345,7 +386,7 @@ def compute_log_density(data: ReplayData) -> np.ndarray:
             ll = behaviour_log_likelihoods(sub, [data.policies[j] for j in js])
             ll += log_c[start : start + step][None, :]
             acc = np.logaddexp(acc, logsumexp_rows(ll))
-        out[spec_trials] = acc - np.log(len(spec_trials))
+        out[spec_trials] = acc - np.log(n_mixture)
     if prop.any():
         out[prop] = data.logged_logp[prop]
     bad = ~np.isfinite(out)
@@ -602,12 +643,23 @@ class MixtureEstimator:
             raise EstimationError("no trials to estimate from")
         sums = self.weight_sums(target, data)
         violations, unchecked = check_support(target, data)
-        sources = {}
+        return self.estimate_from_sums(
+            sums, data.batch.sources, n_propensity_trials=int(data.propensity_trials.sum()),
+            support_violations=violations, unchecked=unchecked,
+        )
+
+    def estimate_from_sums(
+        self, sums: WeightSums, sources: Sequence[str], n_propensity_trials: int = 0,
+        support_violations: tuple[str, ...] = (), unchecked: tuple[str, ...] = (),
+    ) -> Estimate:
+        """The :class:`Estimate` (eq. 2.2 or 2.1) from weight sums over every trial, e.g.
+        the :meth:`WeightSums.combine` of the parts of a store (``sums.n`` trials)."""
+        out = {}
         if sums.degenerate:
             # eq. 2.2 is 0/0; eq. 2.1 is exactly 0 but says nothing: both flagged degenerate
             nan = float("nan")
-            for k in data.batch.sources:
-                sources[k] = SourceEstimate(0.0 if not self.normalized else nan, nan, 0.0, nan, nan)
+            for k in sources:
+                out[k] = SourceEstimate(0.0 if not self.normalized else nan, nan, 0.0, nan, nan)
         else:
             if self.normalized:
                 vals, errs, ssq = sums.normalized(), sums.stderr_normalized(), sums.sum_sq_normalized()
@@ -617,15 +669,15 @@ class MixtureEstimator:
             if not (np.all(np.isfinite(vals)) and np.isfinite(ess)):
                 # returns are finite (ReplayData.check_returns), so a NaN log-likelihood
                 raise EstimationError("the target's importance weights are not numbers (NaN log-likelihood)")
-            for k, name in enumerate(data.batch.sources):
-                sources[name] = SourceEstimate(float(vals[k]), float(errs[k]), float(ess), float(ssq), float(share),
-                                               float(ress[k]))
+            for k, name in enumerate(sources):
+                out[name] = SourceEstimate(float(vals[k]), float(errs[k]), float(ess), float(ssq), float(share),
+                                           float(ress[k]))
         return Estimate(
             self.name,
-            data.n_trials,
-            sources,
-            n_propensity_trials=int(data.propensity_trials.sum()),
-            support_violations=violations,
+            sums.n,
+            out,
+            n_propensity_trials=n_propensity_trials,
+            support_violations=support_violations,
             degenerate=sums.degenerate,
             unchecked=unchecked,
         )
@@ -647,6 +699,91 @@ class ValueAndGrad:
     ess: float
 
 
+@dataclass(frozen=True)
+class GradSums:
+    """Sufficient sums for an estimate and its gradient over a set of trials, scaled by
+    exp(−m) like :class:`WeightSums` (m the largest log-weight, e = exp(lw − m)):
+
+    s0 = Σ e, s1 = Σ e R ``[K]``, s2 = Σ e², g0 = Σ e g ``[d]``, g1 = Σ e R gᵀ ``[K, d]``,
+    g2 = Σ e² g ``[d]``, with g = ∂ log A(h, π)/∂θ, and n the trial count.
+    :meth:`combine` merges two sets of trials exactly (rescaling to the larger m), so
+    chunks, files or a cluster's partial results sum to the whole's
+    (:meth:`value_and_grad`).
+    """
+
+    m: float
+    s0: float
+    s1: np.ndarray
+    s2: float
+    g0: np.ndarray
+    g1: np.ndarray
+    g2: np.ndarray
+    n: int
+
+    @classmethod
+    def empty(cls, n_sources: int, n_params: int, n: int = 0) -> "GradSums":
+        z = np.zeros(n_params)
+        return cls(-np.inf, 0.0, np.zeros(n_sources), 0.0, z, np.zeros((n_sources, n_params)), z, n)
+
+    @classmethod
+    def from_log_weights(cls, log_w: np.ndarray, returns: np.ndarray, grad: np.ndarray) -> "GradSums":
+        """The sums of trials with log-weights ``log_w`` ``[n]``, returns ``[n, K]`` and
+        log-likelihood gradients ``grad`` ``[n, d]``."""
+        k, d = returns.shape[1], grad.shape[1]
+        m = float(np.max(log_w)) if len(log_w) else -np.inf
+        if m == -np.inf:
+            return cls.empty(k, d, len(log_w))
+        e = np.exp(log_w - m)
+        live = e > 0
+        e, r, g = e[live], returns[live], grad[live]
+        return cls(m, e.sum(), e @ r, (e * e).sum(), e @ g, (e[:, None] * r).T @ g, (e * e) @ g, len(log_w))
+
+    def combine(self, other: "GradSums") -> "GradSums":
+        if other.m == -np.inf:
+            return GradSums(self.m, self.s0, self.s1, self.s2, self.g0, self.g1, self.g2, self.n + other.n)
+        if self.m == -np.inf:
+            return GradSums(other.m, other.s0, other.s1, other.s2, other.g0, other.g1, other.g2, self.n + other.n)
+        m = max(self.m, other.m)
+        a, b = np.exp(self.m - m), np.exp(other.m - m)
+        a2, b2 = a * a, b * b
+        return GradSums(
+            m, a * self.s0 + b * other.s0, a * self.s1 + b * other.s1, a2 * self.s2 + b2 * other.s2,
+            a * self.g0 + b * other.g0, a * self.g1 + b * other.g1, a2 * self.g2 + b2 * other.g2, self.n + other.n,
+        )
+
+    def value_and_grad(self, normalized: bool = True) -> "ValueAndGrad":
+        """Eq. 2.2 (or 2.1) and its gradient from the sums (see :func:`estimate_value_and_grad`)."""
+        k, d = self.g1.shape
+        if self.m == -np.inf or self.s0 == 0.0:
+            nan = np.full(k, np.nan)
+            return ValueAndGrad(nan, np.zeros((k, d)), np.nan, np.zeros(d), 0.0)
+        s0 = self.s0
+        sum_sq = self.s2 / s0**2
+        sum_sq_grad = 2 * self.g2 / s0**2 - 2 * sum_sq * self.g0 / s0
+        if normalized:
+            values = self.s1 / s0
+            grads = self.g1 / s0 - values[:, None] * self.g0[None, :] / s0
+        else:
+            scale = np.exp(self.m) / self.n
+            values, grads = scale * self.s1, scale * self.g1
+        return ValueAndGrad(values, grads, float(sum_sq), sum_sq_grad, float(1.0 / sum_sq))
+
+
+def grad_sums(target: Policy, data: ReplayData, chunk_trials: int = DEFAULT_CHUNK_TRIALS) -> GradSums:
+    """:class:`GradSums` over every trial of ``data``, chunk by chunk, combined.
+
+    ``data`` may be a part of a store (its :attr:`ReplayData.mixture_counts` set to the
+    whole store's): the parts' sums then combine into the whole's."""
+    log_q = data.log_density
+    returns = data.batch.returns
+    total = GradSums.empty(returns.shape[1], target.n_params)
+    for start, chunk in data.batch.chunks(chunk_trials):
+        stop = start + chunk.n_trials
+        ll, grad = target.log_likelihood_grad(chunk)
+        total = total.combine(GradSums.from_log_weights(ll - log_q[start:stop], returns[start:stop], grad))
+    return total
+
+
 def estimate_value_and_grad(
     target: Policy, data: ReplayData, normalized: bool = True, chunk_trials: int = DEFAULT_CHUNK_TRIALS
 ) -> ValueAndGrad:
@@ -656,46 +793,7 @@ def estimate_value_and_grad(
       normalised   ∂R̂/∂θ = Σᵢ w̃ᵢ (Rᵢ − R̂) gᵢ
       unnormalised ∂R̂/∂θ = (1/n) Σᵢ wᵢ Rᵢ gᵢ
       ∂(Σ w̃²)/∂θ = 2 Σᵢ w̃ᵢ² gᵢ − 2 (Σ w̃²) Σᵢ w̃ᵢ gᵢ
-    Each chunk's sums are scaled by the running largest log-weight and rescaled when
-    a later chunk holds a larger one.
+    Each chunk's sums are scaled by its largest log-weight and rescaled when combined
+    (:class:`GradSums`).
     """
-    log_q = data.log_density
-    returns = data.batch.returns
-    k, d = returns.shape[1], target.n_params
-    m = -np.inf
-    s0 = s2 = 0.0
-    s1 = np.zeros(k)
-    g0, g2 = np.zeros(d), np.zeros(d)
-    g1 = np.zeros((k, d))
-    for start, chunk in data.batch.chunks(chunk_trials):
-        stop = start + chunk.n_trials
-        ll, grad = target.log_likelihood_grad(chunk)
-        lw = ll - log_q[start:stop]
-        cm = float(np.max(lw)) if len(lw) else -np.inf
-        if cm == -np.inf:
-            continue
-        if cm > m:
-            a = np.exp(m - cm) if m > -np.inf else 0.0
-            s0, s1, s2, g0, g1, g2 = a * s0, a * s1, a * a * s2, a * g0, a * g1, a * a * g2
-            m = cm
-        e = np.exp(lw - m)
-        live = e > 0
-        e, r, grad = e[live], returns[start:stop][live], grad[live]
-        s0 += e.sum()
-        s1 += e @ r
-        s2 += (e * e).sum()
-        g0 += e @ grad
-        g1 += (e[:, None] * r).T @ grad
-        g2 += (e * e) @ grad
-    if m == -np.inf or s0 == 0.0:
-        nan = np.full(k, np.nan)
-        return ValueAndGrad(nan, np.zeros((k, d)), np.nan, np.zeros(d), 0.0)
-    sum_sq = s2 / s0**2
-    sum_sq_grad = 2 * g2 / s0**2 - 2 * sum_sq * g0 / s0
-    if normalized:
-        values = s1 / s0
-        grads = g1 / s0 - values[:, None] * g0[None, :] / s0
-    else:
-        scale = np.exp(m) / data.n_trials
-        values, grads = scale * s1, scale * g1
-    return ValueAndGrad(values, grads, float(sum_sq), sum_sq_grad, float(1.0 / sum_sq))
+    return grad_sums(target, data, chunk_trials).value_and_grad(normalized)

@@ -47,7 +47,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from isreplay.cache import DensityCache, content_key
-from isreplay.data import Trial, TrialBatch, segment_sum
+from isreplay.data import Trial, TrialBatch, TrialIds, compact_rewards, segment_sum, smallest_int_dtype
 from isreplay.errors import IsReplayError, PolicyError, StoreError
 from isreplay.estimators import ReplayData
 from isreplay.policies import Policy, policy_from_spec
@@ -674,6 +674,74 @@ class Store:
         _atomic_write(self.trials_dir / name, lambda tmp: pq.write_table(table, tmp))
         return ids
 
+    def append_batch(self, batch: TrialBatch, policy: Policy, seeds: Sequence[int] | None = None) -> int:
+        """Append the trials of ``batch``, gathered under ``policy`` (with a spec), as one
+        atomic file, built from its flat arrays (the vectorised ``simulate``); ``seeds``:
+        one per trial, or None. Checked as :meth:`append` checks (vectorised) before
+        anything is written; returns the number of trials appended."""
+        n = batch.n_trials
+        if n == 0:
+            return 0
+        if seeds is not None and len(seeds) != n:
+            raise StoreError(f"{len(seeds)} seeds for {n} trials")
+        problem = self._batch_problem(batch)
+        if problem:
+            raise StoreError(f"trials of the append: {problem}")
+        pid = self.add_policy(policy)
+        table = self._batch_table(batch, pid, seeds)
+        name = f"{_now().strftime('%Y%m%dT%H%M%S%fZ')}-{uuid.uuid4().hex[:12]}.parquet"
+        self.trials_dir.mkdir(exist_ok=True)
+        _atomic_write(self.trials_dir / name, lambda tmp: pq.write_table(table, tmp))
+        return n
+
+    def _batch_problem(self, batch: TrialBatch) -> str | None:
+        """:meth:`_trial_problem` over a whole batch at once (no logged probabilities)."""
+        obs_space, n_act, k = self.info.observation_space, self.info.action_space.n, len(self.info.sources)
+        n_steps = batch.n_steps_total
+        if batch.actions.shape != (n_steps,) or batch.rewards.shape != (n_steps, k):
+            return f"actions {list(batch.actions.shape)} / rewards {list(batch.rewards.shape)} for {n_steps} steps and {k} sources"
+        if n_steps and (batch.actions.min() < 0 or batch.actions.max() >= n_act):
+            return f"action out of range [0, {n_act})"
+        obs = batch.observations
+        if obs_space.discrete:
+            if obs.shape != (n_steps,) or (n_steps and (obs.min() < 0 or obs.max() >= obs_space.n)):
+                return f"observation out of range [0, {obs_space.n})"
+        elif obs.shape != (n_steps, obs_space.dim) or not np.all(np.isfinite(obs)):
+            return f"observations must be finite vectors of length {obs_space.dim}"
+        if not np.all(np.isfinite(batch.rewards)):
+            return "a reward is NaN or infinite (rewards must be finite)"
+        return None
+
+    def _batch_table(self, batch: TrialBatch, pid: str, seeds: Sequence[int] | None) -> pa.Table:
+        """The Arrow table of :func:`trial_schema` for ``batch``, list columns built on its arrays."""
+        n = batch.n_trials
+        offsets = pa.array(batch.offsets.astype(np.int32 if batch.n_steps_total < 2**31 else np.int64))
+        lists = pa.ListArray.from_arrays if offsets.type == pa.int32() else pa.LargeListArray.from_arrays
+        obs = batch.observations
+        if self.info.observation_space.discrete:
+            obs_values = pa.array(np.ascontiguousarray(obs, dtype=np.int64))
+        else:
+            flat = pa.array(np.ascontiguousarray(obs, dtype=np.float64).reshape(-1))
+            obs_values = pa.FixedSizeListArray.from_arrays(flat, self.info.observation_space.dim)
+        rewards = np.asarray(batch.rewards, dtype=np.float64)
+        returns = segment_sum(rewards, batch.offsets)
+        columns: dict[str, Any] = {
+            "trial_id": pa.array(_random_trial_ids(n), pa.string()),
+            "policy_id": pa.array([pid] * n, pa.string()),
+            "seed": pa.array(list(seeds) if seeds is not None else [None] * n, pa.int64()),
+            "n_steps": pa.array(np.diff(batch.offsets).astype(np.int32)),
+            "created_at": pa.array([_now()] * n, pa.timestamp("us", tz="UTC")),
+            "observations": lists(offsets, obs_values),
+            "actions": lists(offsets, pa.array(np.ascontiguousarray(batch.actions, dtype=np.int64))),
+        }
+        for k, s in enumerate(self.info.sources):
+            columns[f"rewards_{s}"] = lists(offsets, pa.array(np.ascontiguousarray(rewards[:, k])))
+        for k, s in enumerate(self.info.sources):
+            columns[f"return_{s}"] = pa.array(returns[:, k])
+        columns["behavior_logp"] = pa.nulls(n, pa.list_(pa.float64()))
+        schema = trial_schema(self.info)
+        return pa.Table.from_arrays([columns[f.name].cast(f.type) for f in schema], schema=schema)
+
     def _trial_problem(self, t: Trial, need_logp: bool) -> str | None:
         obs_space, n_act = self.info.observation_space, self.info.action_space.n
         T = len(t.actions)
@@ -774,13 +842,14 @@ class Store:
     def _read_trial_file(self, path: Path) -> pa.Table:
         return self._check_trial_table(path, _read_parquet(path))
 
-    def _check_trial_table(self, path: Path, table: pa.Table) -> pa.Table:
+    def _check_trial_table(self, path: Path, table: pa.Table, first_row: int = 0) -> pa.Table:
         """``table`` cast losslessly to :func:`trial_schema`, after every check of
         ``schemas/v1/trials.columns.json``; a :class:`StoreError` names the file, the
-        trial and the column of the first problem."""
+        trial and the column of the first problem (``table`` may be the rows of a file
+        from ``first_row`` on)."""
         _check_file_version(path, table.schema)
         table = _conform(path, table, trial_schema(self.info), optional=("seed", "behavior_logp"))
-        at = functools.partial(_trial_at, path, table)
+        at = functools.partial(_trial_at, path, table, first_row=first_row)
         for f in table.schema:
             if not f.nullable and table.column(f.name).null_count:
                 raise StoreError(f"{at(_first_true(table.column(f.name).is_null()))}: column '{f.name}' is null")
@@ -871,11 +940,15 @@ class Store:
 
     def _read_trials(
         self, policies: dict[str, Policy | None], problems: list[str] | None = None, broken: Collection[str] = ()
-    ) -> tuple[pa.Table, list[Path]]:
-        """Every trial file checked and concatenated, with each trial's file.
+    ) -> tuple[list["_TrialPart"], list[Path]]:
+        """Every trial file checked and read into compact arrays (:class:`_TrialPart`, a
+        few per file), with each trial's file.
 
-        With ``problems`` given, problems are collected there (every file is read; see
-        :meth:`_reference_problems` for ``broken``); otherwise the first one raises.
+        A file is read in record batches of at most :data:`READ_BATCH_STEPS` steps, each
+        checked and made compact before the next is read, so a load peaks at the compact
+        trials plus one batch. With ``problems`` given, problems are collected there
+        (every file is read; see :meth:`_reference_problems` for ``broken``); otherwise
+        the first one raises.
         """
         def report(msgs: list[str]) -> None:
             if msgs and problems is None:
@@ -883,64 +956,51 @@ class Store:
             if problems is not None:
                 problems.extend(msgs)
 
-        tables, files = [], []
+        ids = sorted(policies)
+        parts: list[_TrialPart] = []
+        files: list[Path] = []
         seen: dict[str, Path] = {}
         for path in self.trial_files():
+            file_parts, light = [], []
             try:
-                table = self._read_trial_file(path)
+                for first_row, table in _trial_batches(path):
+                    table = self._check_trial_table(path, table, first_row)
+                    file_parts.append(_TrialPart.from_table(table, self.info, ids))
+                    light.append(_light_columns(table))
             except IsReplayError as e:
                 report([str(e)])
                 continue
+            table = pa.concat_tables(light) if light else _light_columns(trial_schema(self.info).empty_table())
             msgs = self._reference_problems(path, table, policies, broken)
             for tid in table.column("trial_id").to_pylist():
                 if tid in seen:
                     msgs.append(f"{path}: trial_id {tid} also appears in {seen[tid].name}")
                 seen[tid] = path
             report(msgs[:1] + ([f"{path}: ... and {len(msgs) - 1} more problems"] if len(msgs) > 1 else []))
-            tables.append(table)
+            parts += file_parts
             files += [path] * table.num_rows
-        table = pa.concat_tables(tables) if tables else trial_schema(self.info).empty_table()
-        return table, files
+        return parts, files
 
     def load(self, policies: dict[str, Policy | None] | None = None) -> ReplayData:
-        """Read and validate every trial; returns :class:`ReplayData` for estimation."""
+        """Read and validate every trial; returns :class:`ReplayData` for estimation.
+
+        The trials are compact (issue 15): observations and actions in the smallest
+        integer types, rewards in float32 where exact, trial ids in one Arrow array
+        (:class:`~isreplay.data.TrialIds`); the store's cache, when valid, supplies the
+        denominators and the count statistics in one read."""
         policies = self.load_policies() if policies is None else policies
-        table, _ = self._read_trials(policies)
-        return self._replay_data(table, policies)
+        parts, _ = self._read_trials(policies)
+        return self._data_from_parts(parts, policies)
 
     def _replay_data(self, table: pa.Table, policies: dict[str, Policy | None]) -> ReplayData:
+        """:class:`ReplayData` of the trials of one checked table (cast to :func:`trial_schema`)."""
+        return self._data_from_parts([_TrialPart.from_table(table, self.info, sorted(policies))], policies)
+
+    def _data_from_parts(self, parts: Sequence["_TrialPart"], policies: dict[str, Policy | None]) -> ReplayData:
         info = self.info
-        n_steps = table.column("n_steps").to_numpy(zero_copy_only=False).astype(np.int64)
-        offsets = np.concatenate([[0], np.cumsum(n_steps)]).astype(np.int64)
-        obs_flat = pc.list_flatten(table.column("observations"))
-        if info.observation_space.discrete:
-            obs = obs_flat.to_numpy(zero_copy_only=False).astype(np.int64)
-        else:
-            obs = pc.list_flatten(obs_flat).to_numpy(zero_copy_only=False).astype(float).reshape(-1, info.observation_space.dim)
-        acts = pc.list_flatten(table.column("actions")).to_numpy(zero_copy_only=False).astype(np.int64)
-        rewards = np.stack(
-            [pc.list_flatten(table.column(f"rewards_{s}")).to_numpy(zero_copy_only=False).astype(float) for s in info.sources],
-            axis=1,
-        ) if len(acts) else np.zeros((0, len(info.sources)))
-        returns = np.stack([table.column(f"return_{s}").to_numpy(zero_copy_only=False).astype(float) for s in info.sources], axis=1)
-        batch = TrialBatch(
-            obs, acts, rewards.reshape(-1, len(info.sources)), offsets, info.action_space.n,
-            info.observation_space.n if info.observation_space.discrete else None, info.sources, returns,
-        )
         ids = sorted(policies)
-        lookup = {pid: j for j, pid in enumerate(ids)}
-        policy_index = np.array([lookup[p] for p in table.column("policy_id").to_pylist()], dtype=np.int64)
-        lp = table.column("behavior_logp")
-        logged = None
-        if lp.null_count < table.num_rows:
-            logged = np.full(table.num_rows, np.nan)
-            present = ~lp.is_null().to_numpy(zero_copy_only=False)
-            vals = pc.list_flatten(lp).to_numpy(zero_copy_only=False).astype(float)
-            lp_offsets = np.concatenate([[0], np.cumsum(np.where(present, n_steps, 0))])
-            logged[present] = segment_sum(vals, lp_offsets)[present]
-        data = ReplayData(
-            batch, [policies[p] for p in ids], policy_index, logged, ids, table.column("trial_id").to_pylist()
-        )
+        batch, policy_index, logged, trial_ids = _TrialPart.concatenate(parts, info)
+        data = ReplayData(batch, [policies[p] for p in ids], policy_index, logged, ids, trial_ids)
         cached = self._cached_log_density(data)
         if cached is not None:
             data._log_density = cached
@@ -964,13 +1024,16 @@ class Store:
         return content_key(self.path / "store.json", self.policy_files() + self.trial_files())
 
     def _cached_log_density(self, data: ReplayData) -> np.ndarray | None:
-        return self._density_cache.read(data.n_trials)
+        """The cached denominators of ``data`` (None: missing, stale or corrupt); cached
+        count statistics are adopted by ``data.batch`` on the way."""
+        return self._density_cache.read(data.n_trials, data.batch)
 
     def save_cache(self, data: ReplayData) -> None:
-        """Persist the mixture denominators of ``data`` (cheap to recompute; best effort).
+        """Persist the mixture denominators of ``data``, and the per-trial count statistics
+        its batch has computed (cheap to recompute; best effort).
 
         Saved only if the store's files are unchanged since ``data`` was loaded."""
-        self._density_cache.write(data.log_density, _atomic_write)
+        self._density_cache.write(data.log_density, _atomic_write, counts=data.batch.known_counts())
 
     def _link_problems(self) -> list[str]:
         """Every symbolic link (and non-file trial or policy entry) in the store, as problems."""
@@ -1023,10 +1086,10 @@ class Store:
             problem = None if spec is None else _policy_id_problem(pid, spec)
             if problem:
                 problems.append(f"{path}: {problem}")
-        table, files = self._read_trials(policies, problems, broken)
+        parts, files = self._read_trials(policies, problems, broken)
         if not problems:
             try:
-                data = self._replay_data(table, policies)
+                data = self._data_from_parts(parts, policies)
             except IsReplayError as e:
                 problems.append(f"{self.path}: {e}")
             else:
@@ -1145,6 +1208,135 @@ def _read_parquet(path: Path) -> pa.Table:
         raise StoreError(f"{path}: unreadable Parquet file ({_first_line(e)})") from None
 
 
+#: Steps per record batch when a large trial file is read by :meth:`Store.load`: the
+#: memory of a read is one batch (about 24 bytes a step in Arrow) beside the compact trials.
+READ_BATCH_STEPS = 1 << 21
+
+
+def _trial_batches(path: Path, budget: int | None = None) -> Iterator[tuple[int, pa.Table]]:
+    """``(first_row, table)`` for the record batches of a trial file, of about ``budget``
+    steps each (default :data:`READ_BATCH_STEPS`; one batch for a smaller file). The
+    step count comes from the file's metadata (the ``actions`` values); a file it
+    cannot be read from is read whole (:func:`_read_parquet`)."""
+    budget = READ_BATCH_STEPS if budget is None else budget
+    try:
+        pf = pq.ParquetFile(path)
+        meta = pf.metadata
+        leaf = [i for i in range(meta.num_columns) if meta.schema.column(i).path.split(".")[0] == "actions"]
+        steps = sum(meta.row_group(g).column(leaf[0]).num_values for g in range(meta.num_row_groups)) if len(leaf) == 1 else 0
+        rows = meta.num_rows
+    except Exception:  # pyarrow raises several types for corrupt files: the whole read says why
+        steps, rows = 0, 0
+    if steps <= budget or rows <= 1:
+        yield 0, _read_parquet(path)
+        return
+    batch_rows = max(1, int(rows * budget // steps))
+    metadata = pf.schema_arrow.metadata
+    first = 0
+    try:
+        for b in pf.iter_batches(batch_size=batch_rows):
+            table = pa.Table.from_batches([b]).replace_schema_metadata(metadata)
+            yield first, table
+            first += table.num_rows
+    except IsReplayError:
+        raise
+    except Exception as e:
+        raise StoreError(f"{path}: unreadable Parquet file ({_first_line(e)})") from None
+
+
+def _light_columns(table: pa.Table) -> pa.Table:
+    """``trial_id``, ``policy_id`` and whether ``behavior_logp`` is logged, of a checked
+    table: what :meth:`Store._reference_problems` and the duplicate check read, without
+    the steps (``behavior_logp`` becomes an empty list where logged, null where not)."""
+    lp = table.column("behavior_logp")
+    n = table.num_rows
+    mask = lp.is_null().combine_chunks() if n else pa.array([], pa.bool_())
+    light_lp = pa.ListArray.from_arrays(pa.array(np.zeros(n + 1, np.int32)), pa.array([], pa.float64()), mask=mask)
+    return pa.table({"trial_id": table.column("trial_id"), "policy_id": table.column("policy_id"),
+                     "behavior_logp": light_lp})
+
+
+@dataclass
+class _TrialPart:
+    """Checked trials of one record batch as compact arrays (internal to :meth:`Store.load`)."""
+
+    n_steps: np.ndarray
+    observations: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    returns: np.ndarray
+    policy_index: np.ndarray
+    logged: np.ndarray | None
+    trial_ids: pa.Array
+
+    @classmethod
+    def from_table(cls, table: pa.Table, info: StoreInfo, ids: Sequence[str]) -> "_TrialPart":
+        """A checked table (cast to :func:`trial_schema`) as compact arrays; ``ids`` are the
+        sorted policy ids that ``policy_index`` indexes (-1 for an id not among them)."""
+        k = len(info.sources)
+        n_steps = table.column("n_steps").to_numpy(zero_copy_only=False).astype(np.int64)
+        obs_flat = pc.list_flatten(table.column("observations"))
+        if info.observation_space.discrete:
+            obs = obs_flat.to_numpy(zero_copy_only=False).astype(smallest_int_dtype(info.observation_space.n))
+        else:
+            obs = pc.list_flatten(obs_flat).to_numpy(zero_copy_only=False).astype(float).reshape(-1, info.observation_space.dim)
+        acts = pc.list_flatten(table.column("actions")).to_numpy(zero_copy_only=False).astype(smallest_int_dtype(info.action_space.n))
+        if len(acts):
+            rewards = np.empty((len(acts), k))
+            for j, src in enumerate(info.sources):
+                rewards[:, j] = pc.list_flatten(table.column(f"rewards_{src}")).to_numpy(zero_copy_only=False)
+            rewards = compact_rewards(rewards)
+        else:
+            rewards = np.zeros((0, k), dtype=np.float32)
+        returns = np.stack([table.column(f"return_{s}").to_numpy(zero_copy_only=False).astype(float) for s in info.sources], axis=1)
+        index = pc.index_in(table.column("policy_id"), value_set=pa.array(list(ids), pa.string()))
+        policy_index = index.fill_null(-1).to_numpy(zero_copy_only=False).astype(np.int64)
+        lp = table.column("behavior_logp")
+        logged = None
+        if lp.null_count < table.num_rows:
+            logged = np.full(table.num_rows, np.nan)
+            present = ~lp.is_null().to_numpy(zero_copy_only=False)
+            vals = pc.list_flatten(lp).to_numpy(zero_copy_only=False).astype(float)
+            lp_offsets = np.concatenate([[0], np.cumsum(np.where(present, n_steps, 0))])
+            logged[present] = segment_sum(vals, lp_offsets)[present]
+        tids = table.column("trial_id")
+        tids = tids.combine_chunks() if isinstance(tids, pa.ChunkedArray) else tids
+        return cls(n_steps, obs, acts, rewards, returns, policy_index, logged, tids)
+
+    @staticmethod
+    def concatenate(parts: Sequence["_TrialPart"], info: StoreInfo):
+        """``(batch, policy_index, logged, trial_ids)`` of the parts in order, each array
+        joined and its pieces dropped one kind at a time (the peak is one extra array)."""
+        parts = list(parts)
+        k = len(info.sources)
+        discrete = info.observation_space.discrete
+
+        def join(name: str, empty: np.ndarray) -> np.ndarray:
+            pieces = [getattr(p, name) for p in parts]
+            for p in parts:
+                setattr(p, name, None)
+            return np.concatenate(pieces) if pieces else empty
+
+        n_steps = join("n_steps", np.zeros(0, np.int64))
+        offsets = np.concatenate([[0], np.cumsum(n_steps)]).astype(np.int64)
+        obs_empty = (np.zeros(0, smallest_int_dtype(info.observation_space.n)) if discrete
+                     else np.zeros((0, info.observation_space.dim)))
+        obs = join("observations", obs_empty)
+        acts = join("actions", np.zeros(0, smallest_int_dtype(info.action_space.n)))
+        rewards = join("rewards", np.zeros((0, k), np.float32)).reshape(-1, k)
+        returns = join("returns", np.zeros((0, k))).reshape(-1, k)
+        policy_index = join("policy_index", np.zeros(0, np.int64))
+        logged = None
+        if any(p.logged is not None for p in parts):
+            logged = np.concatenate([p.logged if p.logged is not None else np.full(len(p.trial_ids), np.nan) for p in parts])
+        trial_ids = TrialIds(pa.chunked_array([p.trial_ids for p in parts], pa.string()))
+        batch = TrialBatch(
+            obs, acts, rewards, offsets, info.action_space.n,
+            info.observation_space.n if discrete else None, info.sources, returns,
+        )
+        return batch, policy_index, logged, trial_ids
+
+
 def _check_file_version(path: Path, schema: pa.Schema) -> None:
     """A Parquet file's ``isreplay_schema_version`` key-value metadata: the string "1".
 
@@ -1217,12 +1409,22 @@ def _element_rows(lengths: np.ndarray):
     return lambda k: int(np.searchsorted(np.cumsum(lengths), k, side="right"))
 
 
-def _trial_at(path: Path, table: pa.Table, row: int) -> str:
-    """``"<file>: trial <trial_id>"`` of a row, for messages."""
+def _trial_at(path: Path, table: pa.Table, row: int, first_row: int = 0) -> str:
+    """``"<file>: trial <trial_id>"`` of a row (``table`` holding the file's rows from
+    ``first_row`` on), for messages."""
     tid = table.column("trial_id")[int(row)].as_py()
     if tid is None:
-        return f"{path}: row {row}"
+        return f"{path}: row {int(row) + first_row}"
     return f"{path}: trial {tid if len(tid) <= 64 else tid[:61] + '...'}"
+
+
+def _random_trial_ids(n: int) -> list[str]:
+    """n fresh trial ids in the form of ``uuid.uuid4().hex`` (random, version 4), made in bulk."""
+    b = np.frombuffer(os.urandom(16 * n), dtype=np.uint8).reshape(n, 16).copy()
+    b[:, 6] = (b[:, 6] & 0x0F) | 0x40  # version 4
+    b[:, 8] = (b[:, 8] & 0x3F) | 0x80  # RFC 4122 variant
+    text = b.tobytes().hex()
+    return [text[i : i + 32] for i in range(0, 32 * n, 32)]
 
 
 def _safe_name(pid: str) -> str:
@@ -1233,3 +1435,151 @@ def _safe_name(pid: str) -> str:
 
 def _first_line(e: BaseException) -> str:
     return (str(e).strip().splitlines() or [type(e).__name__])[0]
+
+
+# --------------------------------------------------------------------------- part files
+# Reading a store one file, row group or batch of trials at a time (isreplay.engine:
+# streaming and the Dask engine). Each read checks what Store.load checks of its
+# trials; the whole store's mixture denominators are the engine's business.
+@dataclass(frozen=True)
+class TrialFileScan:
+    """One light read of a trial file: its trial count, steps, trials per row group, trials
+    per policy id and (with ``ids``) a 64-bit hash of every trial id, for the duplicate
+    check of :func:`duplicate_trial_id`."""
+
+    path: Path
+    n_trials: int
+    n_steps: int
+    row_groups: tuple[int, ...]
+    policy_counts: dict[str, int] = field(default_factory=dict)
+    id_hashes: np.ndarray | None = None
+
+
+class _PartReader(Store):
+    """A :class:`Store` whose reads skip the denominators cache: the cache holds the
+    whole store's denominators, and its key hashes every file, so a part must not look."""
+
+    def _cached_log_density(self, data: ReplayData) -> np.ndarray | None:
+        return None
+
+
+def scan_trial_file(store: Store, path: Path, ids: bool = False, counts: bool = True) -> TrialFileScan:
+    """Read ``n_steps``, with ``counts`` ``policy_id`` and with ``ids`` ``trial_id`` of one
+    trial file (Parquet reads only those columns).
+
+    A file whose light columns cannot be read as the schema says is read in full
+    (:meth:`Store._read_trial_file`), so its one-line :class:`StoreError` is the one
+    :meth:`Store.load` gives.
+    """
+    columns = ["n_steps"] + (["policy_id"] if counts else []) + (["trial_id"] if ids else [])
+    try:
+        with pq.ParquetFile(path) as pf:
+            _check_file_version(path, pf.schema_arrow)
+            groups = tuple(pf.metadata.row_group(i).num_rows for i in range(pf.metadata.num_row_groups))
+            table = pf.read(columns=columns)
+        n_steps = table.column("n_steps").cast(pa.int64())
+        pids = table.column("policy_id").cast(pa.string()) if counts else None
+        tids = table.column("trial_id").cast(pa.string()) if ids else None
+        if any(c is not None and c.null_count for c in (n_steps, pids, tids)):
+            raise ValueError("null")
+    except StoreError:
+        raise
+    except Exception:  # the schema's checks say what is wrong; a file they pass is read in full
+        table = store._read_trial_file(path)
+        groups = (table.num_rows,)
+        n_steps = table.column("n_steps")
+        pids = table.column("policy_id") if counts else None
+        tids = table.column("trial_id") if ids else None
+    policy_counts = {}
+    if pids is not None and len(pids):
+        policy_counts = {str(v["values"]): int(v["counts"]) for v in pc.value_counts(pids.combine_chunks()).to_pylist()}
+    hashes = None
+    if tids is not None:
+        import polars as pl
+
+        hashes = pl.Series(tids.combine_chunks()).hash(seed=0).to_numpy().astype(np.uint64)
+    return TrialFileScan(path, len(n_steps), int(pc.sum(n_steps).as_py() or 0), groups, policy_counts, hashes)
+
+
+def scan_trial_files(store: Store, ids: bool = False, counts: bool = True) -> list[TrialFileScan]:
+    """:func:`scan_trial_file` of every trial file, in the order :meth:`Store.load` reads them."""
+    return [scan_trial_file(store, p, ids, counts) for p in store.trial_files()]
+
+
+def duplicate_trial_id(store: Store, scans: Sequence[TrialFileScan]) -> str | None:
+    """The message :meth:`Store.load` gives for the first trial id that repeats (in file
+    and row order), or None. Hash matches are confirmed on the ids themselves."""
+    if not scans:
+        return None
+    hashes = np.concatenate([s.id_hashes for s in scans])
+    file_of = np.repeat(np.arange(len(scans)), [s.n_trials for s in scans])
+    order = np.argsort(hashes, kind="stable")
+    same = hashes[order][1:] == hashes[order][:-1]
+    if not same.any():
+        return None
+    suspects = np.unique(np.concatenate([order[1:][same], order[:-1][same]]))
+    ids: dict[int, list[str]] = {}
+    starts = np.concatenate([[0], np.cumsum([s.n_trials for s in scans])])
+    seen: dict[str, int] = {}
+    for k in suspects:  # in global row order: the first repeat found is the one load reports
+        f = int(file_of[k])
+        if f not in ids:
+            ids[f] = _strings(scans[f].path, _read_parquet(scans[f].path).select(["trial_id"]), "trial_id")
+        tid = ids[f][int(k - starts[f])]
+        if tid in seen:
+            return f"{scans[f].path}: trial_id {tid} also appears in {scans[seen[tid]].path.name}"
+        seen[tid] = f
+    return None
+
+
+def _checked_part(store: Store, path: Path, table: pa.Table, policies: dict[str, Policy | None], validate: bool) -> ReplayData:
+    if validate:
+        table = store._check_trial_table(path, table)
+        problems = store._reference_problems(path, table, policies)
+        if problems:
+            raise StoreError(problems[0])
+    else:  # read and checked before: only the lossless cast to the schema's types
+        table = _conform(path, table, trial_schema(store.info), optional=("seed", "behavior_logp"))
+    return _PartReader(store.path, store.info)._replay_data(table, policies)
+
+
+def read_trial_part(
+    store: Store, path: Path, policies: dict[str, Policy | None], row_groups: Sequence[int] | None = None,
+    validate: bool = True,
+) -> ReplayData:
+    """The trials of one file (or of its ``row_groups``) as :class:`ReplayData`, checked as
+    :meth:`Store.load` checks them; ``policy_index`` indexes ``sorted(policies)``, as in
+    the loaded store, and no denominators are set."""
+    try:
+        with pq.ParquetFile(path) as pf:
+            _check_file_version(path, pf.schema_arrow)
+            table = pf.read() if row_groups is None else pf.read_row_groups(list(row_groups))
+    except StoreError:
+        raise
+    except Exception as e:
+        raise StoreError(f"{path}: unreadable Parquet file ({_first_line(e)})") from None
+    return _checked_part(store, path, table, policies, validate)
+
+
+def iter_trial_chunks(
+    store: Store, path: Path, policies: dict[str, Policy | None], chunk_trials: int, validate: bool = True,
+) -> Iterator[ReplayData]:
+    """The trials of one file in consecutive batches of at most ``chunk_trials`` (Parquet
+    record batches: memory bounded by a batch, not by the file), each as
+    :func:`read_trial_part` gives them. The batches are the same on every pass."""
+    try:
+        pf = pq.ParquetFile(path)
+    except Exception as e:
+        raise StoreError(f"{path}: unreadable Parquet file ({_first_line(e)})") from None
+    with pf:
+        _check_file_version(path, pf.schema_arrow)
+        batches = pf.iter_batches(batch_size=max(1, int(chunk_trials)))
+        while True:
+            try:
+                batch = next(batches)
+            except StopIteration:
+                return
+            except Exception as e:
+                raise StoreError(f"{path}: unreadable Parquet file ({_first_line(e)})") from None
+            table = pa.Table.from_batches([batch])
+            yield _checked_part(store, path, table, policies, validate)

@@ -333,7 +333,7 @@ def store_steps(store: str | Path) -> tuple[pl.DataFrame, dict]:
             cols[f"obs_{j}"] = batch.observations[:, j].astype(np.float64)
     cols["actions"] = batch.actions.astype(np.int64)
     for k, src in enumerate(s.info.sources):
-        cols["rewards" if len(s.info.sources) == 1 else f"rewards_{src}"] = batch.rewards[:, k]
+        cols["rewards" if len(s.info.sources) == 1 else f"rewards_{src}"] = np.asarray(batch.rewards[:, k], dtype=np.float64)
     logp = np.full(N, np.nan)
     if tables:
         lp = pa.concat_arrays([c for t in tables for c in t.column("behavior_logp").chunks]) if N else None
