@@ -14,6 +14,12 @@ so that its estimate describes only the part of its behaviour the store has seen
 Against a known front (MO-Gymnasium's ``pareto_front``): :func:`convex_hull_hypervolume`
 (what expected-value methods over stochastic policies can reach at best),
 :func:`epsilon_shortfall` and :func:`recovered` (which known points a front found).
+
+With a confidence level, each point also carries per-source intervals on its estimate
+(:func:`point_interval`): the interval ``estimate --ci`` gives for its policy, except
+for a jointly chosen mixture under eq. 2.2, whose estimate is the componentwise
+Σₖ αₖ R̂(θₖ) (thesis §4.2.1): its resampling intervals resample that combination
+(:func:`componentwise_stats`), so that the interval belongs to the number shown.
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ import numpy as np
 from isreplay.errors import PolicyError
 from isreplay.estimators import MixtureEstimator, ReplayData
 from isreplay.multi import Bound, MultiResult, choose_policy, hypervolume, pareto_mask
-from isreplay.policies import Policy
+from isreplay.policies import MixturePolicy, Policy
 
 
 def parse_sweep(text: str) -> tuple[str, str, np.ndarray]:
@@ -58,6 +64,9 @@ class FrontierPoint:
     dominated: bool = False
     #: w̄ = (1/n) Σ wᵢ of the policy over the store (:func:`mean_weight`); None when not computed
     mean_weight: float | None = None
+    #: the estimate's intervals (:func:`point_interval`): level, method, reliable, notes and
+    #: ``sources[s] = {"ci_low", "ci_high"}``; None without a confidence level
+    ci: dict | None = None
 
 
 @dataclass
@@ -86,7 +95,7 @@ class Frontier:
             "judge": self.judge,
             "reference_point": None if self.reference is None else self.reference.tolist(),
             "hypervolume": self.hypervolume,
-            "points": [vars(p).copy() for p in self.points],
+            "points": [{k: v for k, v in vars(p).items() if k != "ci" or v is not None} for p in self.points],
         }
 
 
@@ -103,6 +112,164 @@ def mean_weight(policy: Policy, data: ReplayData) -> float:
     if sums.m == -np.inf or sums.n == 0:
         return 0.0
     return float(np.exp(sums.m) * sums.s0 / sums.n)
+
+
+# --------------------------------------------------------------------------- intervals
+#: the smallest mixture weight αₖ whose component's weight concentration makes a
+#: componentwise interval unreliable (joint search floors α at 0.001)
+MIN_JUDGED_ALPHA = 0.01
+
+
+def componentwise_stats(
+    log_targets: np.ndarray, alphas: np.ndarray, log_density: np.ndarray, counts: np.ndarray, returns: np.ndarray,
+):
+    """Σₖ αₖ R̂_b(θₖ) (eq. 2.2 per component, thesis §4.2.1) and its delta-method standard
+    error on each resample b (:class:`~isreplay.intervals.WeightedStats`).
+
+    With w̃_bik = c_bi A(hⁱ, θₖ)/p̄*_b(hⁱ) / Σ_j c_bj A(hʲ, θₖ)/p̄*_b(hʲ) per unit multiplicity,
+    the combination's influence of trial i is φ_bi = Σₖ αₖ w̃_bik (Rⁱ − R̂_b(θₖ)) and
+    se_b² = Σᵢ c_bi φ_bi²; with one component this is the standard error of
+    :func:`~isreplay.intervals.weighted_estimates` (Σ c w̃² (R − R̂)²). ``log_targets`` is
+    ``[C, n]``, ``log_density`` and ``counts`` ``[B, n]``, ``returns`` ``[n, S]``; ``ess`` is
+    the smallest component's (Σ c w)²/Σ c w². A resample where a component with αₖ > 0
+    has no positive weight has ``nan`` values.
+    """
+    from isreplay.intervals import WeightedStats
+
+    counts = np.atleast_2d(counts)
+    n_b, n_s = counts.shape[0], returns.shape[1]
+    values = np.zeros((n_b, n_s))
+    infl = np.zeros((n_b, counts.shape[1], n_s))
+    ess = np.full(n_b, np.inf)
+    for lt, a in zip(np.atleast_2d(log_targets), np.asarray(alphas, float)):
+        if a == 0:
+            continue
+        with np.errstate(invalid="ignore"):
+            lw = np.where(counts > 0, lt[None, :] - log_density, -np.inf)
+        m = lw.max(axis=1)
+        e = np.exp(lw - np.where(np.isfinite(m), m, 0.0)[:, None])
+        ce = counts * e
+        s0 = ce.sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            v = (ce @ returns) / s0[:, None]
+            wt = e / s0[:, None]
+            ess = np.minimum(ess, np.where(s0 > 0, s0**2 / (ce * e).sum(axis=1), 0.0))
+        values += a * v
+        infl += a * wt[:, :, None] * (returns[None, :, :] - v[:, None, :])
+    se = np.sqrt(np.einsum("bi,bis->bs", counts, infl**2))
+    return WeightedStats(values, np.where(np.isnan(values), np.nan, se), ess)
+
+
+def componentwise_interval(
+    mixture: MixturePolicy, data: ReplayData, *, level: float, method: str, return_range=None,
+    n_resamples: int | None = None, seed: int | None = 0,
+):
+    """The interval (:class:`~isreplay.intervals.Interval`) of the componentwise estimate
+    Σₖ αₖ R̂(θₖ) of a mixture under eq. 2.2, by the resampling methods of
+    :func:`~isreplay.intervals.confidence_intervals` (each resample's mixture
+    denominators recomputed, all components on the same resamples, with the same
+    draws as that function) or ``normal``. Unreliable when any component with
+    αₖ ≥ :data:`MIN_JUDGED_ALPHA` is (:func:`~isreplay.intervals.reliability_notes`): a
+    lighter one moves the estimate by at most αₖ times the return range."""
+    from scipy.special import ndtri
+
+    from isreplay.intervals import (
+        DEFAULT_BOOTSTRAP, DEFAULT_RESAMPLES, _BLOCK_ELEMENTS, Interval, IntervalInputs, bca_interval, check_level,
+        check_return_range, jackknife_estimates, m_out_of_n, pareto_khat, percentile_interval, reliability_notes,
+        resample_counts, studentized_interval,
+    )
+
+    level = check_level(level)
+    method = DEFAULT_BOOTSTRAP if method == "bootstrap" else method
+    if method not in ("m-out-of-n", "percentile", "studentized", "bca", "normal"):
+        raise PolicyError(f"the componentwise interval is a resampling or normal interval, not {method!r}")
+    n_resamples = DEFAULT_RESAMPLES if n_resamples is None else int(n_resamples)
+    rr = check_return_range(return_range, len(data.batch.sources))
+    inputs = IntervalInputs.from_data(data)
+    alphas = np.asarray(mixture.weights, float)
+    lts = np.stack([np.asarray(c.log_likelihood(data.batch), float) for c in mixture.components])
+    ones = np.ones((1, inputs.n))
+    base = inputs.log_density(ones)
+    full = componentwise_stats(lts, alphas, base, ones, inputs.returns)
+    theta, se = full.values[0], full.stderr[0]
+    notes: list[str] = []
+    for k, (comp, a) in enumerate(zip(mixture.components, alphas)):
+        if a >= MIN_JUDGED_ALPHA:
+            est = MixtureEstimator(True).estimate(comp, data)
+            why = reliability_notes(est, pareto_khat(lts[k] - base[0]), inputs.n)
+            notes.extend(f"component {k} (α = {a:.3g}): {w.removeprefix('the interval is unreliable: ')}"
+                         for w in why)
+    if notes:
+        notes.insert(0, "the interval is unreliable: a component of the mixture rests on a few trials")
+    alpha = 1.0 - level
+    if not np.isfinite(theta).all():
+        nan = np.full(len(theta), np.nan)
+        return Interval(method, level, nan, nan.copy(), False, tuple(notes) + (
+            "no interval: every importance weight of a component is zero",), rr)
+    if method == "normal":
+        z = ndtri(1 - alpha / 2)
+        lo, hi = theta - z * se, theta + z * se
+    else:
+        rng = np.random.default_rng(seed)
+        m = m_out_of_n(inputs.n) if method == "m-out-of-n" else None
+        block = max(1, _BLOCK_ELEMENTS // max(inputs.n * max(inputs.log_lik.shape[1], 1), 1))
+        parts = []
+        for start in range(0, n_resamples, block):
+            counts = resample_counts(inputs.n, min(block, n_resamples - start), rng, m)
+            parts.append(componentwise_stats(lts, alphas, inputs.log_density(counts), counts, inputs.returns))
+        boot_v = np.concatenate([q.values for q in parts])
+        boot_se = np.concatenate([q.stderr for q in parts])
+        dropped = int(np.isnan(boot_v[:, 0]).sum())
+        if dropped:
+            notes.append(f"{dropped} of {n_resamples} resamples held no trial a component could produce and were "
+                         "left out")
+        if method == "percentile":
+            lo, hi = percentile_interval(boot_v, alpha)
+        elif method in ("studentized", "m-out-of-n"):
+            lo, hi = studentized_interval(theta, se, boot_v, boot_se, alpha)
+        else:
+            jack = sum(a * jackknife_estimates(inputs.log_lik, inputs.policy_of, lt, inputs.returns, True, inputs.fixed)
+                       for lt, a in zip(lts, alphas) if a > 0)
+            lo, hi = bca_interval(theta, boot_v, jack, alpha)
+    if rr is not None:
+        lo, hi = np.maximum(lo, rr[:, 0]), np.minimum(hi, rr[:, 1])
+    return Interval(method, level, np.asarray(lo, float), np.asarray(hi, float),
+                    reliable=not any(n.startswith("the interval is unreliable") for n in notes),
+                    notes=tuple(notes), return_range=rr)
+
+
+def point_interval(
+    policy: Policy, data: ReplayData, *, level: float, method: str = "bootstrap", normalized: bool = True,
+    return_range=None, componentwise: bool = False, n_resamples: int | None = None, seed: int | None = 0,
+) -> dict:
+    """A frontier point's intervals: ``{"level", "method", "reliable", "notes", "sources":
+    {s: {"ci_low", "ci_high"}}}`` (``None`` where a method gives no such side).
+
+    The interval of ``estimate --ci`` for ``policy``
+    (:func:`~isreplay.intervals.confidence_intervals`, seed ``seed``), except for a
+    ``componentwise`` mixture under eq. 2.2 with a resampling or normal method:
+    :func:`componentwise_interval`, the interval of the estimate the point shows. (Under
+    eq. 2.1 the componentwise estimate is the mixture's own, and HCOPE or
+    Bernstein bounds bound the mixture's true return Σₖ αₖ R(θₖ) directly.)
+    """
+    from isreplay.intervals import DEFAULT_RESAMPLES, confidence_intervals
+
+    if componentwise and normalized and isinstance(policy, MixturePolicy) and method not in ("hcope", "bernstein"):
+        iv = componentwise_interval(policy, data, level=level, method=method, return_range=return_range,
+                                    n_resamples=n_resamples, seed=seed)
+    else:
+        est = MixtureEstimator(normalized).estimate(policy, data)
+        iv = confidence_intervals(policy, data, level=level, method=method, normalized=normalized,
+                                  return_range=return_range, estimate=est,
+                                  n_resamples=DEFAULT_RESAMPLES if n_resamples is None else n_resamples, seed=seed)
+
+    def num(v) -> float | None:
+        v = float(v)
+        return v if np.isfinite(v) else None
+
+    return {"level": iv.level, "method": iv.method, "reliable": bool(iv.reliable), "notes": list(iv.notes),
+            "sources": {s: {"ci_low": num(iv.low[k]), "ci_high": num(iv.high[k])}
+                        for k, s in enumerate(data.batch.sources)}}
 
 
 def simplex_weights(k: int, n: int) -> np.ndarray:
@@ -226,9 +393,11 @@ def sweep(
     judge_name: str = "exact",
     reference: Sequence[float] | None = None,
     progress: Callable[[int], None] | None = None,
+    interval: Callable[[MultiResult], dict] | None = None,
     **choose_kw,
 ) -> Frontier:
-    """Choose a policy for each setting (kwargs of :func:`choose_policy`) and judge it."""
+    """Choose a policy for each setting (kwargs of :func:`choose_policy`) and judge it;
+    ``interval(result)`` (e.g. :func:`point_interval`) gives each point its ``ci``."""
     sources = data.batch.sources
     front = Frontier(tuple(sources), judge=judge_name)
     for i, setting in enumerate(settings):
@@ -246,6 +415,7 @@ def sweep(
             feasible=r.feasible,
             policy=r.policy.to_spec(),
             mean_weight=mean_weight(r.policy, data),
+            ci=None if interval is None else interval(r),
         ))
         if progress is not None:
             progress(i + 1)

@@ -10,18 +10,29 @@ Varying a coordinate of a simplex block (a row of a table, a distribution of a
 controller) keeps the block a distribution: the other entries of the block are
 rescaled proportionally to fill the remaining mass (for a 2-entry block, the other
 entry is 1 − value). Coordinates of a box (Boltzmann weights) are just set.
+
+With ``ci`` a level, every grid point also gets the confidence interval of each
+source's estimate (:func:`isreplay.intervals.confidence_intervals`, the same call,
+seed and resamples as ``estimate --ci`` at that policy) and a mark of whether the
+interval can be trusted (low ESS, weight concentration, a heavy Pareto tail). The
+resampling methods cost about ``resamples × n × K`` operations per grid point (n trials,
+K distinct behaviour policies) against ``n`` for the estimate alone: the surface's
+intervals take roughly as long as ``resamples`` surfaces without them.
 """
 
 from __future__ import annotations
 
+import csv
+import dataclasses
 import re
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from pathlib import Path
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
 from isreplay.errors import EstimationError, PolicyError
-from isreplay.estimators import DEFAULT_BLOCK_ELEMENTS, ReplayData, WeightSums
+from isreplay.estimators import DEFAULT_BLOCK_ELEMENTS, Estimate, ReplayData, SourceEstimate, WeightSums
 from isreplay.policies.base import Policy
 
 _MASS_TOL = 1e-9
@@ -206,6 +217,12 @@ class SurfaceResult:
     ``ess`` (Σw)²/Σw², ``exact[source]`` the exact return (``None`` without a model).
     Grid points where no policy exists (probabilities of a row summing past 1) and
     points where every weight is zero hold NaN.
+
+    With intervals (``estimate_surface(..., ci=LEVEL)``): ``ci_low[source]`` and
+    ``ci_high[source]`` (NaN where a method gives no such side: HCOPE's upper end),
+    ``ci_reliable`` 1.0 where the point's interval can be trusted, 0.0 where
+    :func:`isreplay.intervals.reliability_notes` says it cannot (NaN at infeasible
+    points), and ``ci`` what produced them (level, method, seed, resamples, return range).
     """
 
     axes: tuple[Axis, ...]
@@ -218,6 +235,10 @@ class SurfaceResult:
     ess: np.ndarray
     exact: dict[str, np.ndarray] | None = None
     template: dict = field(default_factory=dict)
+    ci_low: dict[str, np.ndarray] | None = None
+    ci_high: dict[str, np.ndarray] | None = None
+    ci_reliable: np.ndarray | None = None
+    ci: dict | None = None
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -236,7 +257,7 @@ class SurfaceResult:
         return tuple(float(a.values[i]) for a, i in zip(self.axes, pos))
 
     def to_dict(self) -> dict:
-        return {
+        d = {
             "axes": [a.to_dict() for a in self.axes],
             "estimator": self.estimator,
             "n_trials": self.n_trials,
@@ -248,6 +269,52 @@ class SurfaceResult:
             "ess": _nested(self.ess),
             "exact": None if self.exact is None else {s: _nested(v) for s, v in self.exact.items()},
         }
+        if self.ci is not None:
+            for s in self.sources:
+                d["sources"][s]["ci_low"] = _nested(self.ci_low[s])
+                d["sources"][s]["ci_high"] = _nested(self.ci_high[s])
+            rel = self.ci_reliable
+            d["ci"] = {**self.ci, "reliable": np.where(np.isnan(rel), None, rel == 1.0).tolist(),
+                       "n_unreliable": int(np.sum(rel == 0.0))}
+        return d
+
+    def rows(self) -> list[dict]:
+        """One dict per grid point, row-major: each axis's value (by its label), then per
+        source its value, stderr, interval and exact return, then ESS, Σw̃² and the
+        interval's reliability; undefined numbers are ``None``."""
+        def num(a: np.ndarray, pos) -> float | None:
+            v = float(a[pos])
+            return v if np.isfinite(v) else None
+
+        out = []
+        for pos in np.ndindex(*self.shape):
+            row: dict[str, Any] = {a.label: float(a.values[i]) for a, i in zip(self.axes, pos)}
+            for s in self.sources:
+                row[f"{s}_value"] = num(self.values[s], pos)
+                row[f"{s}_stderr"] = num(self.stderr[s], pos)
+                if self.ci is not None:
+                    row[f"{s}_ci_low"] = num(self.ci_low[s], pos)
+                    row[f"{s}_ci_high"] = num(self.ci_high[s], pos)
+                if self.exact is not None:
+                    row[f"{s}_exact"] = num(self.exact[s], pos)
+            row["ess"] = num(self.ess, pos)
+            row["sum_sq_weights"] = num(self.sum_sq_weights, pos)
+            if self.ci is not None:
+                r = self.ci_reliable[pos]
+                row["ci_reliable"] = None if np.isnan(r) else bool(r == 1.0)
+            out.append(row)
+        return out
+
+    def write_csv(self, path: str | Path) -> Path:
+        """The grid as a CSV file, one line per point (:meth:`rows`; an undefined number
+        is an empty field)."""
+        path = Path(path)
+        rows = self.rows()
+        with path.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows({k: ("" if v is None else v) for k, v in r.items()} for r in rows)
+        return path
 
 
 def _check_axes(axes: Sequence[Axis] | Axis, template: Policy) -> tuple[Axis, ...]:
@@ -328,12 +395,33 @@ def _summaries(sums: WeightSums, normalized: bool, k: int) -> tuple[np.ndarray, 
     return sums.unnormalized(), sums.stderr_unnormalized(), sums.sum_sq_unnormalized(), sums.ess()
 
 
+def _point_estimate(sums: WeightSums, normalized: bool, n: int, sources: Sequence[str]) -> Estimate:
+    """The :class:`Estimate` of one grid point from its weight sums, as
+    :meth:`MixtureEstimator.estimate` reports it (its low-ESS rules judge the interval)."""
+    k = len(sources)
+    vals, errs, ssq, ess = _summaries(sums, normalized, k)
+    if sums.degenerate:
+        share, ress = float("nan"), np.full(k, np.nan)
+    else:
+        share, ress = sums.max_weight_share(), sums.return_ess()
+    return Estimate("normalized" if normalized else "unnormalized", n, {
+        name: SourceEstimate(float(vals[i]), float(errs[i]), float(ess), float(ssq), float(share), float(ress[i]))
+        for i, name in enumerate(sources)}, degenerate=sums.degenerate)
+
+
 def estimate_surface(
     data: ReplayData,
     template: Policy,
     axes: Sequence[Axis] | Axis,
     normalized: bool = True,
     exact_model: Any = None,
+    *,
+    ci: float | None = None,
+    ci_method: str = "bootstrap",
+    return_range: Sequence[float] | None = None,
+    ci_resamples: int | None = None,
+    ci_seed: int | None = 0,
+    progress: Callable[[int], None] | None = None,
 ) -> SurfaceResult:
     """The estimated return surface of ``template`` varied along ``axes`` (thesis figs 2.3/2.4, 3.6/3.7).
 
@@ -343,6 +431,13 @@ def estimate_surface(
     policies come from one ``log_likelihood_many`` call (one matrix product for tables,
     one feature array for Boltzmann policies). ``exact_model`` (a
     :class:`~isreplay.worlds.FiniteModel`) adds the exact return of every grid policy.
+
+    ``ci`` (a level, e.g. 0.95) adds every feasible point's interval by ``ci_method``
+    (:func:`isreplay.intervals.confidence_intervals` with ``ci_resamples`` resamples,
+    default :data:`~isreplay.intervals.DEFAULT_RESAMPLES`, and ``ci_seed``: the interval
+    ``estimate --ci`` gives at that policy), judged reliable or not by the point's own
+    estimate; the likelihoods under the behaviour policies are computed once for the
+    grid. ``progress(k)`` is called after the k-th interval.
     """
     axes = _check_axes(axes, template)
     policies = grid_policies(template, axes)
@@ -355,6 +450,7 @@ def estimate_surface(
     ess = np.full(n_points, np.nan)
     live = [j for j, p in enumerate(policies) if p is not None]
     template.check_spaces(data.batch.n_observations, data.batch.n_actions)
+    point_sums: dict[int, WeightSums] = {}
     if data.n_trials and live:
         log_q = data.log_density
         returns = data.batch.returns
@@ -363,6 +459,12 @@ def estimate_surface(
             for col, j in enumerate(js):
                 sums = WeightSums.from_log_weights(lw[:, col], returns)
                 vals[j], errs[j], ssq[j], ess[j] = _summaries(sums, normalized, k)
+                if ci is not None:
+                    point_sums[j] = sums
+    intervals = None
+    if ci is not None:
+        intervals = _grid_intervals(data, policies, point_sums, normalized, ci, ci_method, return_range,
+                                    ci_resamples, ci_seed, progress)
     exact = None
     if exact_model is not None:
         from isreplay.exact import exact_returns
@@ -382,7 +484,55 @@ def estimate_surface(
         ess=ess.reshape(shape),
         exact=exact,
         template=template.to_spec(),
+        **({} if intervals is None else _reshape_intervals(intervals, sources, shape)),
     )
+
+
+def _grid_intervals(data, policies, point_sums, normalized, level, method, return_range, n_resamples, seed,
+                    progress) -> dict:
+    """``{"low": [P, K], "high": [P, K], "reliable": [P], "ci": {...}}``: the interval of
+    every feasible grid point (:func:`isreplay.intervals.confidence_intervals`, the
+    behaviour likelihoods shared)."""
+    from isreplay.intervals import (
+        CI_METHODS, DEFAULT_RESAMPLES, IntervalInputs, check_level, check_return_range, confidence_intervals,
+    )
+
+    level = check_level(level)
+    if method not in CI_METHODS:
+        raise EstimationError(f"unknown interval method {method!r} (choose from {', '.join(CI_METHODS)})")
+    k, n_points = len(data.batch.sources), len(policies)
+    n_resamples = DEFAULT_RESAMPLES if n_resamples is None else int(n_resamples)
+    if n_resamples < 10:
+        raise EstimationError(f"Expect at least 10 resamples for a bootstrap interval, actually: {n_resamples}")
+    low, high = np.full((n_points, k), np.nan), np.full((n_points, k), np.nan)
+    reliable = np.full(n_points, np.nan)
+    inputs = IntervalInputs.from_data(data) if point_sums else None
+    resolved, notes = method, []
+    for count, j in enumerate(sorted(point_sums), start=1):
+        est = _point_estimate(point_sums[j], normalized, data.n_trials, data.batch.sources)
+        iv = confidence_intervals(policies[j], data, level=level, method=method, normalized=normalized,
+                                  return_range=return_range, estimate=est, n_resamples=n_resamples, seed=seed,
+                                  inputs=inputs)
+        low[j], high[j], reliable[j], resolved = iv.low, iv.high, 1.0 if iv.reliable else 0.0, iv.method
+        notes.extend(n for n in iv.notes if not n.startswith("the interval is unreliable") and n not in notes)
+        if progress is not None:
+            progress(count)
+    n_bad = int(np.sum(reliable == 0.0))
+    if n_bad:
+        notes.append(f"{n_bad} of {len(point_sums)} grid points have an unreliable interval (low ESS, weight "
+                     "concentration or a heavy Pareto tail of the weights): the data cannot say how far their "
+                     "estimates may be off")
+    rr = check_return_range(return_range, k)
+    info = {"level": level, "method": resolved, "seed": seed,
+            "resamples": n_resamples if resolved in ("m-out-of-n", "percentile", "studentized", "bca") else None,
+            "return_range": None if rr is None else rr.tolist(), "notes": notes}
+    return {"low": low, "high": high, "reliable": reliable, "ci": info}
+
+
+def _reshape_intervals(iv: dict, sources: Sequence[str], shape: tuple[int, ...]) -> dict:
+    return {"ci_low": {s: iv["low"][:, i].reshape(shape) for i, s in enumerate(sources)},
+            "ci_high": {s: iv["high"][:, i].reshape(shape) for i, s in enumerate(sources)},
+            "ci_reliable": iv["reliable"].reshape(shape), "ci": iv["ci"]}
 
 
 def behaviour_points(data: ReplayData, template: Policy, axes: Sequence[Axis] | Axis) -> np.ndarray:
