@@ -17,11 +17,13 @@ import numpy as np
 from isreplay.errors import IsReplayError, PolicyError, StoreError
 from isreplay.estimators import Estimate, MixtureEstimator, ReplayData
 from isreplay.policies import Policy, load_policy
-from isreplay.simulate import Interrupted, iter_trials
+from isreplay.simulate import Interrupted, iter_trial_batches, iter_trials, vector_rollout
 from isreplay.store import SpaceInfo, Store, StoreInfo, policy_id_for
 
-#: trials written per atomic file by :func:`simulate_to_store`.
+#: trials written per atomic file by :func:`simulate_to_store` when they run one by one.
 TRIALS_PER_FILE = 1_000
+#: How :func:`simulate_to_store` runs trials: vectorised where it can, or as asked.
+SIMULATE_METHODS = ("auto", "vectorized", "env")
 #: Seeds are stored in the trials' 64-bit signed ``seed`` column.
 SEED_MAX = 2**63 - 1
 #: The most memory states an fsc policy may have (``--memory-states``): the search's
@@ -137,14 +139,23 @@ def simulate_to_store(
     external_memory: int | None = None,
     progress: Callable[[int], None] | None = None,
     grid: str = "discrete",
+    method: str = "auto",
 ) -> dict:
     """Run ``policy`` for ``n_trials`` in a world and append the trials to ``store``.
 
     ``grid``: how an integer-grid observation is read (``make_env``): ``discrete`` (one
     row-major index, the shape in store.json) or ``box`` (the world's coordinates).
 
+    ``method``: ``"auto"`` simulates all trials at once where
+    :func:`~isreplay.simulate.vector_rollout` can (isreplay's finite worlds, the robot,
+    FrozenLake/CliffWalking/Taxi with tabular, fsc, boltzmann, factored policies and
+    their mixtures), in files of about 4 million steps, else trial by trial through
+    ``env.step`` (``"env"`` forces that; ``"vectorized"`` refuses it). The trials are
+    the same for a seed either way, except in the toy-text worlds, whose trials end
+    early: there the vectorised trials differ from ``"env"``'s (same distribution).
+
     The store is created when missing; otherwise its world and spaces must match.
-    Trials are appended in atomic files of :data:`TRIALS_PER_FILE`. Ctrl-C appends the
+    Trials run one by one are appended in atomic files of :data:`TRIALS_PER_FILE`. Ctrl-C appends the
     trials finished so far and raises :class:`~isreplay.simulate.Interrupted`, which
     counts them; a full disk raises :class:`StoreError` saying what was kept.
     """
@@ -155,6 +166,13 @@ def simulate_to_store(
     env = make_env(env_id, env_kwargs, external_memory=external_memory, grid=grid)
     pol = _policy_arg(policy, getattr(env.unwrapped, "default_features", None))
     _check_fits(pol, env)
+    if method not in SIMULATE_METHODS:
+        raise ValueError(f"Expect `method` to be one of {SIMULATE_METHODS}, actually: {method!r}")
+    rollout = None if method == "env" else vector_rollout(env, pol)
+    if rollout is None and method == "vectorized":
+        raise PolicyError(f"no vectorised simulator for a {type(pol).__name__} policy in {env_id}: it needs a finite "
+                          "world, the robot or a toy-text world, and a tabular, fsc, boltzmann or factored policy "
+                          "(or a mixture of them)")
     s = Store.create(store, store_info_for_env(env, env_id, env_kwargs, external_memory))
     _check_writable(s)
     returns = []
@@ -173,8 +191,22 @@ def simulate_to_store(
         done += len(trials)
         returns.extend(t.returns for t in trials)
 
+    def append_batch(batch, seeds) -> None:
+        nonlocal done
+        try:
+            s.append_batch(batch, pol, seeds)
+        except OSError as e:
+            raise StoreError(f"{store}: cannot append trials ({_reason(e)}); {done} trial(s) from this run are "
+                             "in the store") from None
+        done += batch.n_trials
+        returns.append(batch.returns)
+
     try:
-        for start in range(0, n_trials, TRIALS_PER_FILE):
+        if rollout is not None:  # all trials at once, in large files
+            for batch, seeds in iter_trial_batches(rollout, n_trials, seed, progress):
+                append_batch(batch, seeds)
+                del batch  # not held while the next block is simulated
+        for start in range(0, 0 if rollout is not None else n_trials, TRIALS_PER_FILE):  # one by one
             count = min(TRIALS_PER_FILE, n_trials - start)
             chunk, running = [], True
             for t in iter_trials(
@@ -188,11 +220,12 @@ def simulate_to_store(
         if running and chunk:  # keep the trials that finished (an append cut short is not redone)
             append(chunk)
         raise Interrupted(store, done, stored_trial_count(s)) from None
-    mean = np.mean(returns, axis=0)
+    mean = np.mean(np.vstack(returns), axis=0)
     return {
         "store": str(store),
         "policy_id": pid,
         "n_appended": done,
+        "method": "env" if rollout is None else rollout.method,
         "mean_return": {name: float(mean[k]) for k, name in enumerate(s.info.sources)},
     }
 
@@ -200,9 +233,12 @@ def simulate_to_store(
 def estimate_from_store(
     store: str | Path, target: Policy | str | Path, normalized: bool = True, per_decision: bool = False,
     ci: float | None = None, ci_method: str = "bootstrap", return_range: Sequence[float] | None = None,
+    plan=None,
 ) -> Estimate:
     """Estimate a target's return from every trial in ``store`` (thesis eqs. 2.1/2.2; with
-    ``per_decision``, their per-decision forms, :mod:`isreplay.per_decision`)."""
+    ``per_decision``, their per-decision forms, :mod:`isreplay.per_decision`). ``plan``
+    (:func:`plan_for_store`) may stream the store or run on Dask (:mod:`isreplay.engine`);
+    by default the store is loaded."""
     s = Store.open(store)
     pol = _policy_arg(target, s.info.default_features)
     obs = s.info.observation_space
@@ -210,6 +246,13 @@ def estimate_from_store(
         pol.check_spaces(obs.n if obs.discrete else None, s.info.action_space.n)
     except PolicyError as e:
         raise PolicyError(f"target does not fit the store: {e}") from None
+    if plan is not None and plan.mode != "loaded":  # streamed, or on Dask workers
+        from isreplay.engine import open_engine
+
+        if per_decision or ci is not None:
+            raise _needs_loading(plan, "--ci" if ci is not None else "a per-decision estimator")
+        with open_engine(s, plan) as engine:
+            return engine.estimate(pol, normalized)
     data = s.load()
     if data.n_trials == 0:
         raise StoreError(f"{store}: the store holds no trials")
@@ -229,6 +272,28 @@ def estimate_from_store(
             raise IsReplayError("--ci applies to the normalized and unnormalized estimators (eqs. 2.1/2.2)")
         result = with_interval(s, pol, data, result, ci, ci_method, return_range, normalized)
     return result
+
+
+def plan_for_store(store: str | Path, engine: str = "local", scheduler: str | None = None,
+                   memory_limit: str | int | None = None):
+    """How ``estimate``, ``optimize`` and ``surface`` run on ``store``: loaded, streamed
+    (its size estimate is over ``memory_limit``, default half the machine's memory) or
+    on Dask (``engine="dask"``, at ``scheduler`` or on a LocalCluster); an
+    :class:`isreplay.engine.Plan` for their ``plan`` argument, and for the output."""
+    from isreplay.engine import plan_execution
+
+    return plan_execution(Store.open(store), engine, scheduler, memory_limit)
+
+
+def _needs_loading(plan, what: str) -> IsReplayError:
+    """The refusal of something only the loaded store does, under a streamed or Dask plan."""
+    from isreplay.engine import format_size
+
+    if plan.engine == "dask":
+        return IsReplayError(f"{what} runs on the loaded store only: use --engine local")
+    return IsReplayError(
+        f"{what} needs the store loaded, but its trials need about {format_size(plan.estimated_bytes)} loaded, over "
+        f"the memory limit of {format_size(plan.memory_limit)}: raise --memory-limit")
 
 
 def default_return_range(s: Store, data: ReplayData) -> tuple[np.ndarray, str | None]:
@@ -327,13 +392,22 @@ def exact_for_env(
     pol = _policy_arg(policy, getattr(env.unwrapped, "default_features", None))
     _check_fits(pol, env)
     own = getattr(env.unwrapped, "exact_returns", None)  # e.g. the robot's lattice enumeration
-    values = own(pol) if callable(own) and external_memory is None else exact_returns(finite_model(env), pol)
-    return {
+    full = getattr(env.unwrapped, "exact_evaluation", None)  # values with details (the market's sd, truncation)
+    details = None
+    if callable(full) and external_memory is None:
+        evaluation = full(pol)
+        values, details = evaluation.returns, evaluation.to_dict()
+    else:
+        values = own(pol) if callable(own) and external_memory is None else exact_returns(finite_model(env), pol)
+    out = {
         "env": env_id,
         "env_kwargs": dict(env_kwargs or {}),
         "external_memory": external_memory,
         "sources": {name: {"value": float(values[k])} for k, name in enumerate(reward_sources(env))},
     }
+    if details is not None:
+        out["details"] = details
+    return out
 
 
 # --------------------------------------------------------------------------- policy classes
@@ -412,8 +486,10 @@ def optimize_store(
     ci_method: str = "hcope",
     return_range: Sequence[float] | None = None,
     seed: int | None = 0,
+    plan=None,
 ):
-    """Search on the estimate from every trial in ``store``.
+    """Search on the estimate from every trial in ``store``; ``plan`` (:func:`plan_for_store`)
+    may stream the store or run on Dask, for one-source search (:func:`isreplay.engine.optimize_on`).
 
     With ``confidence`` and ``constraints``, the safety test (:func:`safety_tested_optimum`):
     a :class:`~isreplay.intervals.SafetyResult`, whose ``policy`` is ``None`` (and no
@@ -429,13 +505,26 @@ def optimize_store(
     if out is not None:
         check_out_path(out)  # before the search, not after it
     s = Store.open(store)
-    data = s.load()
-    if data.n_trials == 0:
+    on_engine = plan is not None and plan.mode != "loaded"  # streamed, or on Dask workers
+    data = None if on_engine else s.load()
+    if data is not None and data.n_trials == 0:
         raise StoreError(f"{store}: the store holds no trials")
     template, _ = policy_template(policy_class, s.info, memory_states, features)
     choose = PolicyChooser(s.info, template, maximize=maximize, theta=theta, normalized=normalized,
                           floor=DEFAULT_FLOOR if floor is None else floor, constraints=constraints,
                           method=method, weights=weights, beta=beta, search_tol=search_tol)
+    if on_engine:
+        from isreplay.engine import open_engine, optimize_on
+
+        if confidence is not None or not choose.simple:
+            raise _needs_loading(plan, "the safety test (--confidence)" if confidence is not None else
+                                 "bounded or several-source search (--constraint, --method, --weights)")
+        with open_engine(s, plan) as engine:
+            result = optimize_on(engine, template, source=choose.source, normalized=normalized,
+                                 theta_max=choose.theta, floor=choose.floor, ftol=choose.search_tol)
+        if out is not None:
+            _save_out(result.policy, out)
+        return result
     if confidence is not None:
         tested = safety_tested_optimum(s, data, choose, confidence, ci_method, return_range, normalized, seed)
         if out is not None and tested.policy is not None:
@@ -812,16 +901,29 @@ def surface_from_store(
     exact: bool = False,
     out: str | Path | None = None,
     source: str | None = None,
+    ci: float | None = None,
+    ci_method: str = "bootstrap",
+    return_range: Sequence[float] | None = None,
+    ci_resamples: int | None = None,
+    csv: str | Path | None = None,
+    progress=None,
+    plan=None,
 ):
-    """The estimated return surface of ``target`` over one or two of its parameters (and a plot).
+    """The estimated return surface of ``target`` over one or two of its parameters (and a plot);
+    ``plan`` (:func:`plan_for_store`) may stream the store or run on Dask (no ``ci`` there).
 
     ``vary`` holds one or two strings such as ``probs[0][0]=0:1:51`` (see
     :func:`isreplay.surface.parse_vary`); with ``exact`` the world's exact surface is added.
+    ``ci`` adds every grid point's interval, the one :func:`estimate_from_store` gives
+    there (same method, seed 0, resamples, and default return range); ``csv`` writes the
+    grid, one line per point.
     """
     from isreplay.surface import behaviour_points, estimate_surface, parse_vary
 
     if out is not None:
         check_out_path(out)
+    if csv is not None:
+        check_out_path(csv, "--csv")
     s = Store.open(store)
     pol = _policy_arg(target, s.info.default_features)
     obs = s.info.observation_space
@@ -832,6 +934,10 @@ def surface_from_store(
     if not 1 <= len(vary) <= 2:
         raise PolicyError("give one or two --vary axes")
     axes = [parse_vary(v, pol) for v in vary]
+    if plan is not None and plan.mode != "loaded":  # streamed, or on Dask workers
+        if ci is not None:
+            raise _needs_loading(plan, "--ci")
+        return _surface_on_engine(s, plan, pol, axes, normalized, exact, out, source, csv)
     data = s.load()
     if data.n_trials == 0:
         raise StoreError(f"{store}: the store holds no trials")
@@ -844,11 +950,45 @@ def surface_from_store(
         model = finite_model(make_env(s.info.world_id, s.info.world_kwargs, external_memory=s.info.external_memory, grid=_store_grid(s.info)))
     if source is not None and source not in s.info.sources:
         raise StoreError(f"unknown source {source!r} (sources: {', '.join(s.info.sources)})")
-    result = estimate_surface(data, pol, axes, normalized=normalized, exact_model=model)
+    range_note = None
+    if ci is not None and return_range is None:  # as estimate --ci (with_interval): the world's range
+        return_range, range_note = default_return_range(s, data)
+    result = estimate_surface(data, pol, axes, normalized=normalized, exact_model=model, ci=ci, ci_method=ci_method,
+                              return_range=return_range, ci_resamples=ci_resamples, progress=progress)
+    if range_note is not None and ci_method in ("hcope", "bernstein"):
+        result.ci["notes"].append(range_note)
     if out is not None:
         from isreplay.plots import plot_surface
 
         plot_surface(result, out, source=source, points=behaviour_points(data, pol, axes))
+    if csv is not None:
+        result.write_csv(csv)
+    return result
+
+
+def _surface_on_engine(s: Store, plan, pol: Policy, axes, normalized: bool, exact: bool, out, source, csv):
+    """:func:`surface_from_store` on a streamed or Dask engine (:func:`isreplay.engine.surface_on`)."""
+    from isreplay.engine import open_engine, surface_on
+    from isreplay.surface import behaviour_points
+
+    model = None
+    if exact:
+        from isreplay.worlds import finite_model, make_env
+
+        if not s.info.world_id:
+            raise StoreError(f"{s.path}: the store does not name its world, so --exact cannot build it")
+        model = finite_model(make_env(s.info.world_id, s.info.world_kwargs, external_memory=s.info.external_memory, grid=_store_grid(s.info)))
+    if source is not None and source not in s.info.sources:
+        raise StoreError(f"unknown source {source!r} (sources: {', '.join(s.info.sources)})")
+    with open_engine(s, plan) as engine:
+        result = surface_on(engine, pol, axes, normalized=normalized, exact_model=model)
+        points = behaviour_points(engine.summary, pol, axes)
+    if out is not None:
+        from isreplay.plots import plot_surface
+
+        plot_surface(result, out, source=source, points=points)
+    if csv is not None:
+        result.write_csv(csv)
     return result
 
 
@@ -872,11 +1012,16 @@ def frontier_from_store(
     floor: float | None = None,
     out: str | Path | None = None,
     progress=None,
+    ci: float | None = None,
+    ci_method: str = "bootstrap",
+    return_range: Sequence[float] | None = None,
 ):
     """Sweep a constraint level (``'SOURCE>=lo:hi:n'``) or ``sweep_weights`` weight settings of a
     two-source store, choose a policy at each on the store's estimates and judge it by
-    ``exact`` evaluation or ``evaluate`` (Monte Carlo, ``trials``)."""
-    from isreplay.frontier import parse_sweep, sweep
+    ``exact`` evaluation or ``evaluate`` (Monte Carlo, ``trials``). ``ci`` gives each
+    point's estimate per-source intervals (:func:`isreplay.frontier.point_interval`: those
+    of :func:`estimate_from_store` for its policy, seed 0, the same default return range)."""
+    from isreplay.frontier import parse_sweep, point_interval, sweep
     from isreplay.multi import Bound
     from isreplay.policies import DEFAULT_FLOOR
     from isreplay.worlds import finite_model, make_env
@@ -924,9 +1069,23 @@ def frontier_from_store(
             return np.array([r[n]["value"] for n in srcs]), np.array([r[n]["stderr"] for n in srcs])
     else:
         raise PolicyError(f"unknown judge {judge!r} (exact or evaluate)")
+    interval = None
+    if ci is not None:
+        from isreplay.intervals import check_level
+
+        check_level(ci)
+        rr, range_note = (return_range, None) if return_range is not None else default_return_range(s, data)
+        keep_note = range_note is not None and ci_method in ("hcope", "bernstein")
+
+        def interval(r):
+            d = point_interval(r.policy, data, level=ci, method=ci_method, normalized=normalized, return_range=rr,
+                               componentwise=bool(r.details.get("componentwise")))
+            if keep_note:
+                d["notes"].append(range_note)
+            return d
     front = sweep(data, template, settings, judge_fn, judge_name=judge if judge == "exact" else f"evaluate ({trials} trials)",
                   reference=reference, progress=progress, normalized=normalized, theta_max=theta,
-                  floor=DEFAULT_FLOOR if floor is None else floor)
+                  floor=DEFAULT_FLOOR if floor is None else floor, interval=interval)
     if out is not None:
         from isreplay.plots import plot_frontier
 

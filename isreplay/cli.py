@@ -207,6 +207,12 @@ def envs(
         typer.echo(f"{r['id']:<{width}}  {r['description']}")
 
 
+class SimulateMethod(str, Enum):
+    auto = "auto"
+    vectorized = "vectorized"
+    env = "env"
+
+
 @app.command()
 def simulate(
     env: Annotated[str, typer.Argument(help="A registered Gymnasium id (e.g. isreplay/LeftRight-v0) or module:callable.")],
@@ -217,6 +223,13 @@ def simulate(
     env_kwargs: EnvKwargs = None,
     external_memory: ExternalMemoryOpt = None,
     grid: GridOpt = GridMode.discrete,
+    method: Annotated[SimulateMethod, typer.Option(
+        "--method", help="auto (default): all trials at once where the world and policy allow (isreplay's finite "
+                         "worlds, the robot, FrozenLake/CliffWalking/Taxi under a time limit; tabular, fsc, boltzmann, "
+                         "factored policies and mixtures), in files of about 4 million steps, else one by one through "
+                         "env.step; env: always one by one; vectorized: all at once or an error. The trials for a seed are the "
+                         "same either way, except in the toy-text worlds, whose trials end early: there the "
+                         "vectorised trials differ from env's (same distribution).")] = SimulateMethod.auto,
     as_json: JsonFlag = False,
 ) -> None:
     """Run a policy in a world and append its trials to a store."""
@@ -227,12 +240,12 @@ def simulate(
     with _counting_interrupts(store), _trial_progress(trials, quiet=as_json) as progress:
         result = simulate_to_store(
             env, policy, trials, store, seed=seed, env_kwargs=kwargs, external_memory=external_memory,
-            progress=progress, grid=grid.value,
+            progress=progress, grid=grid.value, method=method.value,
         )
     if as_json:
         _print_json(result)
         return
-    typer.echo(f"appended {result['n_appended']} trials of policy {result['policy_id']} to {store}")
+    typer.echo(f"appended {result['n_appended']} trials of policy {result['policy_id']} to {store} ({result['method']})")
     for s, v in result["mean_return"].items():
         typer.echo(f"  mean return {s}: {_fmt(v)}")
 
@@ -348,6 +361,48 @@ def _ci_text(s: dict, ci: dict | None = None) -> str:
     return f"  [{_fmt(s['ci_low'])}, {_fmt(s['ci_high'])}]{mark}"
 
 
+class EngineName(str, Enum):
+    local = "local"
+    dask = "dask"
+
+
+def _check_size(value: str | None) -> str | None:
+    if value is not None:
+        from isreplay.engine import parse_size
+
+        try:
+            parse_size(value)
+        except ValueError as e:
+            raise typer.BadParameter(str(e)) from None
+    return value
+
+
+EngineOpt = Annotated[EngineName, typer.Option(
+    "--engine", help="local (default): in this process, loading the store when its size estimate is within "
+                     "--memory-limit, else streaming it one batch of trials at a time (the same numbers); dask: the "
+                     "same partial sums as a map-reduce over the store's files on a Dask cluster (--scheduler, or a "
+                     "LocalCluster of 2 workers); needs pip install 'isreplay[dask]'.")]
+SchedulerOpt = Annotated[Optional[str], typer.Option(
+    "--scheduler", metavar="ADDRESS", help="The Dask scheduler for --engine dask, e.g. tcp://host:8786 (default: a "
+                                           "LocalCluster started for the command).")]
+MemoryLimitOpt = Annotated[Optional[str], typer.Option(
+    "--memory-limit", metavar="SIZE", callback=_check_size,
+    help="Load the store when its trials need at most this much memory (e.g. 2GiB, 500MB), else stream it "
+         "(default: half of the machine's memory; --engine local). The output says which (engine, mode).")]
+
+
+def _plan(store: Path, engine: EngineName, scheduler: str | None, memory_limit: str | None):
+    from isreplay.api import plan_for_store
+
+    return plan_for_store(store, engine.value, scheduler, memory_limit)
+
+
+def _with_plan(d: dict, plan) -> dict:
+    """``d`` with how it was computed: ``engine``, ``mode`` and the plan's details."""
+    d["engine"], d["mode"], d["execution"] = plan.engine, plan.mode, plan.to_dict()
+    return d
+
+
 @app.command()
 def estimate(
     store: Annotated[Path, typer.Argument(help="Store directory.")],
@@ -365,6 +420,9 @@ def estimate(
     ci: CIOpt = None,
     ci_method: CIMethodOpt = CIMethod.bootstrap,
     return_range: ReturnRangeOpt = None,
+    engine: EngineOpt = EngineName.local,
+    scheduler: SchedulerOpt = None,
+    memory_limit: MemoryLimitOpt = None,
     as_json: JsonFlag = False,
 ) -> None:
     """Estimate a target policy's return on every reward source from a store.
@@ -374,10 +432,11 @@ def estimate(
     """
     from isreplay.api import estimate_from_store
 
+    plan = _plan(store, engine, scheduler, memory_limit)
     est = estimate_from_store(store, target, normalized=estimator in (EstimateName.normalized, EstimateName.per_decision_normalized),
                               per_decision=estimator.value.startswith("per-decision"),
-                              ci=ci, ci_method=ci_method.value, return_range=_return_range(return_range))
-    d = est.to_dict()
+                              ci=ci, ci_method=ci_method.value, return_range=_return_range(return_range), plan=plan)
+    d = _with_plan(est.to_dict(), plan)
     refuse = bool(est.support_violations) and not allow_support_violations and not est.degenerate
     if as_json:
         _print_json(d)
@@ -391,6 +450,7 @@ def estimate(
             typer.echo(
                 f"  {name}: {_fmt(s['value'])} ± {_fmt(s['stderr'])}{_ci_text(s, d.get('ci'))}   ESS {_fmt(s['ess'])}   Σw̃² {_fmt(s['sum_sq_weights'])}"
             )
+        typer.echo(plan.describe())
         for note in d["notes"]:
             typer.echo(f"note: {note}", err=True)
     if est.degenerate:  # the number asked for does not exist: say so, and fail
@@ -424,6 +484,14 @@ def exact(
         return
     for name, s in result["sources"].items():
         typer.echo(f"{name}: {_fmt(s['value'], '.6f')}")
+    for key, value in (result.get("details") or {}).items():  # e.g. the market's sd and truncation bound
+        typer.echo(f"  {key}: {value if isinstance(value, (int, str)) else _fmt_details(value)}")
+
+
+def _fmt_details(value) -> str:
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_fmt(v, '.6g') for v in value) + "]"
+    return _fmt(value, ".6g")
 
 
 class PolicyClassName(str, Enum):
@@ -441,6 +509,7 @@ class Explore(str, Enum):
 class Learner(str, Enum):
     is_ = "is"
     reinforce = "reinforce"
+    sarsa = "sarsa"
 
 
 PolicyClassOpt = Annotated[PolicyClassName, typer.Option("--policy-class", help="Policy class to search (factored: one table for the move and one for the write of --external-memory).")]
@@ -558,18 +627,22 @@ def optimize(
         "--ci-method", help="The bound of the safety test: hcope (default; needs the return range) or any "
                             "--ci-method of 'estimate'.")] = None,
     return_range: ReturnRangeOpt = None,
+    engine: EngineOpt = EngineName.local,
+    scheduler: SchedulerOpt = None,
+    memory_limit: MemoryLimitOpt = None,
     as_json: JsonFlag = False,
 ) -> None:
     """Find the policy of a class that maximises the estimate (greedy search, thesis §2.6; ch. 4 with several sources)."""
     from isreplay.api import optimize_store
 
     m, w, b = _method_args(method, joint, weights, alpha, beta)
+    plan = _plan(store, engine, scheduler, memory_limit)
     result = optimize_store(store, policy_class.value, memory_states=memory_states, features=features, maximize=maximize,
                             theta=theta, normalized=estimator is EstimatorName.normalized, out=out, floor=floor,
                             constraints=constraint or (), method=m, weights=w, beta=b, search_tol=search_tol,
                             confidence=confidence, ci_method="hcope" if safety_method is None else safety_method.value,
-                            return_range=_return_range(return_range))
-    d = result.to_dict()
+                            return_range=_return_range(return_range), plan=plan)
+    d = _with_plan(result.to_dict(), plan)
     d["out"] = str(out) if confidence is None or d["solution"] is not None else None
     if confidence is not None:
         _print_safety(d, maximize, as_json)
@@ -580,6 +653,7 @@ def optimize(
         _print_json(d)
         return
     _print_search(d, maximize)
+    typer.echo(plan.describe())
     typer.echo(f"wrote {out}")
 
 
@@ -598,7 +672,7 @@ def learn(
     out: Annotated[Optional[Path], typer.Option("--out", help="Write the final policy here (JSON): chosen on the whole store after the last trial (one source: the largest estimate minus 0.5 sigma sqrt(sum w~^2) among the greedy optimum and the stored policies).")] = None,
     explore: Annotated[Explore, typer.Option("--explore", help="greedy: maximise the estimate; random: sample policies (thesis fig 2.4).")] = Explore.greedy,
     init: Annotated[Optional[Path], typer.Option("--init", help="First policy (default: uniform; random for fsc and factored).")] = None,
-    learner: Annotated[Learner, typer.Option("--learner", help="is: importance sampling; reinforce: Williams' REINFORCE baseline.")] = Learner.is_,
+    learner: Annotated[Learner, typer.Option("--learner", help="is: importance sampling; reinforce: Williams' REINFORCE baseline; sarsa: tabular SARSA with the per-step change in info['net_worth'] as reward (the market worlds; thesis §5.2.3), from an empty store.")] = Learner.is_,
     until_stable: Annotated[bool, typer.Option("--until-stable", help="Stop early by the rule of thesis §5.2.3 (20 stable trials).")] = False,
     stall_window: Annotated[int, typer.Option("--stall-window", min=0, help="Greedy, one source: after N trials in a row that returned exactly the estimate (the best stored return), run a neighbour of the greedy policy not tried before (one decision, e.g. a table row or, for a factored table, one observation's joint action, moved to another vertex; single changes first); 0 disables.")] = 2,
     env_kwargs: EnvKwargs = None,
@@ -613,8 +687,8 @@ def learn(
     floor: Annotated[Optional[float], typer.Option("--floor", min=0.0, max=0.5, help="Smallest probability search may use (default 1e-3; 0.02 for --joint and --method mixture, whose joint climb needs trials that stray from the per-source optima to see a compromise).")] = None,
     search_tol: SearchTolOpt = None,
     phase_trials: Annotated[Optional[int], typer.Option("--phase-trials", min=1, help="--joint or --method mixture: trials of each source's own phase (thesis §4.2 step 1: single-source learning of source 1, then of source 2, ... until the store holds N, 2N, ... trials; the joint climb from their α-mixture runs the rest). Default: 30 % of --trials each of two sources (60 % split among the sources), at least 10.")] = None,
-    step_size: Annotated[float, typer.Option("--step-size", min=0.0, help="REINFORCE: initial step size α₀.")] = 0.01,
-    step_decay: Annotated[float, typer.Option("--step-decay", min=0.0, help="REINFORCE: α_t = α₀ / (1 + decay·t).")] = 0.0,
+    step_size: Annotated[float, typer.Option("--step-size", min=0.0, help="REINFORCE and SARSA: initial step size α₀.")] = 0.01,
+    step_decay: Annotated[float, typer.Option("--step-decay", min=0.0, help="REINFORCE and SARSA: α_t = α₀ / (1 + decay·t).")] = 0.0,
     baseline: Annotated[Optional[float], typer.Option("--baseline", min=0.0, max=1.0, help="REINFORCE: decay of the moving-average return baseline (omit with --no-baseline).")] = 0.9,
     no_baseline: Annotated[bool, typer.Option("--no-baseline", help="REINFORCE without a baseline.")] = False,
     as_json: JsonFlag = False,
@@ -631,6 +705,15 @@ def learn(
     from isreplay.api import learn_in_env
     from isreplay.learn import SEED_STRIDE
 
+    if learner is Learner.sarsa:  # the TD baseline of thesis §5.2.3 (isreplay.baselines.learn_sarsa)
+        given = {"--policy-class other than tabular": policy_class.value != "tabular", "--constraint": constraint,
+                 "--method/--joint/--weights": method or joint or weights, "--theta": theta is not None,
+                 "--init": init, "--until-stable": until_stable, "--search-tol": search_tol is not None,
+                 "--external-memory": external_memory, "--memory-states": memory_states, "--features": features,
+                 "--explore random": explore is not Explore.greedy}
+        _learn_sarsa(env, store, trials, seed, out, step_size, step_decay, _parse_env_kwargs(env_kwargs), as_json,
+                     [k for k, v in given.items() if v])
+        return
     m, w, b = _method_args(method, joint, weights, alpha, beta)
     _check_seed(seed, trials, SEED_STRIDE, "learn")
 
@@ -659,6 +742,31 @@ def learn(
     typer.echo(f"{store}: {d['n_trials']} trials ({d['n_new_trials']} new)" + ("; stopped: stable" if d["stopped_stable"] else ""))
     if d["best_estimate"] is not None:
         typer.echo(f"  estimate of the final policy: {_fmt(d['best_estimate'])}")
+    if out is not None:
+        typer.echo(f"wrote {out}")
+
+
+def _learn_sarsa(env: str, store: Path, trials: int, seed, out, step_size: float, step_decay: float, env_kwargs,
+                 as_json: bool, unused: list[str]) -> None:
+    """``learn --learner sarsa``: :func:`isreplay.baselines.learn_sarsa_in_env`, printed as ``learn`` prints."""
+    from isreplay.baselines import learn_sarsa_in_env
+    from isreplay.errors import PolicyError
+
+    if unused:
+        raise PolicyError(f"--learner sarsa learns a table on the observation; it takes no {', '.join(unused)}")
+
+    def progress(it) -> None:
+        if not as_json:
+            typer.echo(f"trial {it.trial_number:5d}/{trials}  return {', '.join(_fmt(v) for v in it.returns)}", err=True)
+
+    with _counting_interrupts(store, "; SARSA does not continue a store (its Q table is not stored)"):
+        result, sources = learn_sarsa_in_env(env, store, trials, seed=seed, env_kwargs=env_kwargs, out=out,
+                                             progress=progress, alpha=step_size, alpha_decay=step_decay)
+    d = result.to_dict(sources)
+    if as_json:
+        _print_json(d)
+        return
+    typer.echo(f"{store}: {d['n_trials']} trials ({d['n_new_trials']} new), SARSA")
     if out is not None:
         typer.echo(f"wrote {out}")
 
@@ -706,22 +814,73 @@ def surface(
     exact: Annotated[bool, typer.Option("--exact", help="Add the true surface (finite worlds).")] = False,
     estimator: EstimatorOpt = EstimatorName.normalized,
     source: Annotated[Optional[str], typer.Option("--source", help="Source to plot (default: the first).")] = None,
+    ci: Annotated[Optional[float], typer.Option(
+        "--ci", callback=_check_level, metavar="LEVEL",
+        help="Add every grid point's confidence interval at this level (e.g. 0.95): the one 'estimate --ci' gives "
+             "at that policy (same --ci-method, seed 0, resamples, return range), as ci_low/ci_high in --json and "
+             "--csv and as a shaded band on a 1-D plot, hatched where the interval is unreliable (ci.reliable). "
+             "Costly: a resampling method takes about as long per point as --ci-resamples estimates.")] = None,
+    ci_method: CIMethodOpt = CIMethod.bootstrap,
+    return_range: ReturnRangeOpt = None,
+    ci_resamples: Annotated[Optional[int], typer.Option(
+        "--ci-resamples", min=10, help="Bootstrap resamples per grid point (default 2000, as 'estimate --ci'; "
+                                       "fewer is faster and coarser).")] = None,
+    csv: Annotated[Optional[Path], typer.Option("--csv", help="Also write the grid as CSV, one line per point "
+                                                "(values, stderr, intervals, exact, ESS, reliability).")] = None,
+    engine: EngineOpt = EngineName.local,
+    scheduler: SchedulerOpt = None,
+    memory_limit: MemoryLimitOpt = None,
     as_json: JsonFlag = False,
 ) -> None:
     """The estimated return surface over one or two policy parameters, beside its variance proxy."""
     from isreplay.api import surface_from_store
 
-    result = surface_from_store(store, target, vary, normalized=estimator is EstimatorName.normalized, exact=exact,
-                                out=out, source=source)
-    d = result.to_dict()
+    plan = _plan(store, engine, scheduler, memory_limit)
+    with typer.progressbar(length=_grid_size(vary), label="intervals", file=sys.stderr,
+                           hidden=ci is None or not sys.stderr.isatty()) as bar:
+        result = surface_from_store(store, target, vary, normalized=estimator is EstimatorName.normalized, exact=exact,
+                                    out=out, source=source, ci=ci, ci_method=ci_method.value,
+                                    return_range=_return_range(return_range), ci_resamples=ci_resamples, csv=csv,
+                                    progress=_Progress(bar), plan=plan)
+    d = _with_plan(result.to_dict(), plan)
     d["out"] = str(out)
+    if csv is not None:
+        d["csv"] = str(csv)
     if as_json:
         _print_json(d)
         return
-    typer.echo(f"surface over {' x '.join(a.label for a in result.axes)} ({' x '.join(map(str, result.shape))} points)")
+    typer.echo(f"surface over {' x '.join(a.label for a in result.axes)} ({' x '.join(map(str, result.shape))} points)"
+               + (f"; {d['ci']['level']:g} intervals by {d['ci']['method']}" if "ci" in d else ""))
     name = source or result.sources[0]
-    typer.echo(f"  {name}: largest estimate at {result.argmax(name)}" + (f", largest exact value at {result.argmax(name, exact=True)}" if exact else ""))
+    best = result.argmax(name)
+    line = f"  {name}: largest estimate at {best}"
+    if "ci" in d:
+        pos = tuple(int(np.argmin(np.abs(a.values - v))) for a, v in zip(result.axes, best))
+        src = {"ci_method": d["ci"]["method"], "ci_low": float(result.ci_low[name][pos]),
+               "ci_high": float(result.ci_high[name][pos])}
+        src = {k: (v if not isinstance(v, float) or math.isfinite(v) else None) for k, v in src.items()}
+        line += f" ({_fmt(float(result.values[name][pos]))}{_ci_text(src, {'reliable': bool(result.ci_reliable[pos] == 1.0)})})"
+    typer.echo(line + (f", largest exact value at {result.argmax(name, exact=True)}" if exact else ""))
+    if "ci" in d:
+        typer.echo(f"  intervals unreliable at {d['ci']['n_unreliable']} of {int(np.prod(result.shape))} grid points")
+        for note in d["ci"]["notes"]:
+            typer.echo(f"note: {note}", err=True)
+    typer.echo(plan.describe())
+    if csv is not None:
+        typer.echo(f"wrote {csv}")
     typer.echo(f"wrote {out}")
+
+
+def _grid_size(vary: list[str]) -> int:
+    """The number of grid points the ``--vary`` specs ask for (1 where one cannot be read:
+    the library says why)."""
+    size = 1
+    for v in vary:
+        try:
+            size *= max(int(v.rsplit(":", 1)[1]), 1)
+        except (ValueError, IndexError):
+            pass
+    return size
 
 
 class Judge(str, Enum):
@@ -747,6 +906,14 @@ def frontier(
     reference: Annotated[Optional[str], typer.Option("--reference", help="Hypervolume reference point r1,r2,... (default: 10% of each source's range below its worst judged value).")] = None,
     theta: ThetaOpt = None,
     floor: FloorOpt = None,
+    ci: Annotated[Optional[float], typer.Option(
+        "--ci", callback=_check_level, metavar="LEVEL",
+        help="Give each point's estimate per-source confidence intervals at this level (e.g. 0.95): those of "
+             "'estimate --ci' for its policy (same --ci-method, seed 0, return range); a joint mixture's "
+             "componentwise estimate gets the interval of that combination. In --json as ci.sources, in the text "
+             "beside each estimate, as error bars on the plot.")] = None,
+    ci_method: CIMethodOpt = CIMethod.bootstrap,
+    return_range: ReturnRangeOpt = None,
     as_json: JsonFlag = False,
 ) -> None:
     """The trade-off frontier: sweep a constraint or the weights, judge each policy, mark dominated points."""
@@ -756,6 +923,7 @@ def frontier(
         store, policy_class.value, sweep_constraint=sweep_constraint, sweep_weights=sweep_weights, method=method.value,
         maximize=maximize, constraints=constraint or (), memory_states=memory_states, features=features, judge=judge.value,
         trials=trials, seed=seed, reference=_floats(reference, "--reference"), theta=theta, floor=floor, out=out,
+        ci=ci, ci_method=ci_method.value, return_range=_return_range(return_range),
     )
     d = front.to_dict()
     d["out"] = str(out)
@@ -763,12 +931,35 @@ def frontier(
         _print_json(d)
         return
     srcs = d["sources"]
-    typer.echo(f"{'setting':<28} " + " ".join(f"{'est ' + s:>14} {'judged ' + s:>16}" for s in srcs) + "  dominated")
+    wide = 24 if ci is not None else 0
+    typer.echo(f"{'setting':<28} " + " ".join(f"{'est ' + s:>14}" + (f" {'interval ' + s:>{wide}}" if wide else "")
+                                              + f" {'judged ' + s:>16}" for s in srcs) + "  dominated")
     for p in d["points"]:
-        typer.echo(f"{p['label']:<28} " + " ".join(f"{_fmt(p['estimate'][s], '>14.4g')} {_fmt(p['judged'][s], '>16.4g')}" for s in srcs)
-                   + ("  yes" if p["dominated"] else ""))
+        typer.echo(f"{p['label']:<28} " + " ".join(
+            f"{_fmt(p['estimate'][s], '>14.4g')}" + (f" {_point_ci_text(p, s):>{wide}}" if wide else "")
+            + f" {_fmt(p['judged'][s], '>16.4g')}" for s in srcs) + ("  yes" if p["dominated"] else ""))
     typer.echo(f"hypervolume {_fmt(d['hypervolume'])} above reference point {d['reference_point']}")
+    if ci is not None:
+        first = d["points"][0]["ci"]
+        bad = sum(not p["ci"]["reliable"] for p in d["points"])
+        typer.echo(f"{first['level']:g} intervals by {first['method']}; unreliable (*) at {bad} of {len(d['points'])} points")
+        shown: list[str] = []
+        for p in d["points"]:
+            for note in p["ci"]["notes"]:
+                if note not in shown:
+                    shown.append(note)
+                    typer.echo(f"note: {p['label']}: {note}", err=True)
     typer.echo(f"wrote {out}")
+
+
+def _point_ci_text(p: dict, source: str) -> str:
+    """``[low, high]`` of a frontier point's interval on ``source`` (``[>= low]`` for a
+    lower bound), ``*`` when it is unreliable."""
+    iv = p["ci"]["sources"][source]
+    mark = "" if p["ci"]["reliable"] else "*"
+    if iv["ci_high"] is None and iv["ci_low"] is not None:
+        return f"[>= {_fmt(iv['ci_low'], '.4g')}]{mark}"
+    return f"[{_fmt(iv['ci_low'], '.4g')}, {_fmt(iv['ci_high'], '.4g')}]{mark}"
 
 
 class ExportFormat(str, Enum):

@@ -75,7 +75,11 @@ def plot_surface(
     Panels side by side, in the manner of thesis figs 2.3/2.4 (1-D and 2-D surfaces)
     and 3.6/3.7. 2-D surfaces are filled contours with the first axis horizontal; the
     estimate and the exact return share one colour scale. 1-D surfaces are lines (the
-    estimate with a ±1 standard-error band and the exact return dashed on top).
+    estimate with a ±1 standard-error band and the exact return dashed on top); a surface
+    with intervals (``estimate_surface(..., ci=LEVEL)``) shades each point's interval
+    instead, hatched and marked with crosses where the interval is unreliable (low ESS,
+    weight concentration), and a one-sided bound (HCOPE) as a shade from the bound up to
+    the estimate.
     ``points`` ``[P, n_axes]`` (e.g. :func:`isreplay.surface.behaviour_points`) are
     marked as dots: the sampled behaviour policies. ``source`` defaults to the first.
     """
@@ -90,19 +94,23 @@ def plot_surface(
     heading = title or f"{source}: {result.estimator} IS estimate from {result.n_trials} trials"
     fig.suptitle(heading)
     if len(result.axes) == 1:
-        _surface_1d(axs, result, est, exact, result.stderr[source], pts)
+        _surface_1d(axs, result, est, exact, result.stderr[source], pts, source)
     else:
         _surface_2d(fig, axs, result, est, exact, pts)
     return _save(fig, path)
 
 
-def _surface_1d(axs, result, est, exact, err, pts) -> None:
+def _surface_1d(axs, result, est, exact, err, pts, source) -> None:
     axis = result.axes[0]
     x = axis.values
-    yr = _finite_range(est, exact, est + err, est - err)
     ax = axs[0]
     ax.plot(x, est, color="C0", label="estimate")
-    ax.fill_between(x, est - err, est + err, color="C0", alpha=0.25, linewidth=0, label="±1 s.e.")
+    if result.ci is not None:
+        yr = _interval_band(ax, x, est, exact, result.ci_low[source], result.ci_high[source], result.ci_reliable,
+                            result.ci)
+    else:
+        yr = _finite_range(est, exact, est + err, est - err)
+        ax.fill_between(x, est - err, est + err, color="C0", alpha=0.25, linewidth=0, label="±1 s.e.")
     if exact is not None:
         ax.plot(x, exact, color="k", linestyle="--", label="exact")
     ax.set_title("estimated return")
@@ -130,6 +138,29 @@ def _surface_1d(axs, result, est, exact, err, pts) -> None:
             a.plot(pts[:, 0], np.full(len(pts), 0.02), "o", color="k", markersize=5,
                    transform=a.get_xaxis_transform(), clip_on=False, label="behaviour policies")
     axs[0].legend(loc="best", fontsize="small")
+
+
+def _interval_band(ax, x, est, exact, low, high, reliable, info) -> tuple[float, float] | None:
+    """Shade the intervals of a 1-D surface: solid where reliable, hatched (with a cross
+    on the estimate) where not; a one-sided bound shades from the bound to the estimate.
+    Returns the y range to show: the estimate, the exact return and the reliable ends
+    (the unreliable ends only when no point is reliable)."""
+    one_sided = not np.isfinite(high).any() and np.isfinite(low).any()
+    top = est if one_sided else high
+    ok = reliable == 1.0
+    bad = reliable == 0.0
+    # a segment between two points is drawn in the style of its worse end
+    bad_seg = bad | np.r_[bad[1:], False] | np.r_[False, bad[:-1]]
+    name = f"{info['level']:g} {'lower bound' if one_sided else 'interval'} ({info['method']})"
+    ax.fill_between(x, low, top, where=ok, color="C0", alpha=0.25, linewidth=0, label=name)
+    if bad.any():
+        ax.fill_between(x, low, top, where=bad_seg, facecolor="none", edgecolor="C1", hatch="///", linewidth=0,
+                        alpha=0.6, label="interval unreliable (low ESS / weight concentration)")
+        ax.plot(x[bad], est[bad], "x", color="C1", markersize=5)
+    if one_sided:
+        ax.plot(x, low, color="C0", linestyle=":", linewidth=1)
+    ends = [low[ok], top[ok]] if ok.any() else [low, top]
+    return _finite_range(est, exact, *ends)
 
 
 def _surface_2d(fig, axs, result, est, exact, pts) -> None:
@@ -181,6 +212,26 @@ def _log_ticks(lo: float, hi: float) -> np.ndarray:
     ticks = np.array([m * 10.0**d for d in decades for m in (1, 2, 5)])
     ticks = ticks[(ticks >= lo * (1 - 1e-9)) & (ticks <= hi * (1 + 1e-9))]
     return ticks if len(ticks) >= 2 else np.array([lo, hi])
+
+
+def _frontier_error_bars(ax, pts, x, y, ex, ey) -> None:
+    """Error bars of each point's interval on sources x and y around its estimate (a
+    missing end, as HCOPE's upper one, draws no bar on that side)."""
+    def ends(src, centre):
+        lo = np.array([np.nan if p.ci is None or p.ci["sources"][src]["ci_low"] is None else p.ci["sources"][src]["ci_low"]
+                       for p in pts], float)
+        hi = np.array([np.nan if p.ci is None or p.ci["sources"][src]["ci_high"] is None else p.ci["sources"][src]["ci_high"]
+                       for p in pts], float)
+        return np.vstack([np.nan_to_num(np.maximum(centre - lo, 0.0)), np.nan_to_num(np.maximum(hi - centre, 0.0))])
+
+    xerr, yerr = ends(x, ex), ends(y, ey)
+    ok = np.array([p.ci is not None and p.ci["reliable"] for p in pts])
+    info = next(p.ci for p in pts if p.ci is not None)
+    for mask, color, label in ((ok, "0.45", f"{info['level']:g} interval ({info['method']})"),
+                               (~ok, "C1", "interval unreliable (low ESS / weight concentration)")):
+        if mask.any():
+            ax.errorbar(ex[mask], ey[mask], xerr=xerr[:, mask], yerr=yerr[:, mask], fmt="none", ecolor=color,
+                        elinewidth=0.9, capsize=2.5, zorder=2, label=label)
 
 
 def plot_learning_curves(
@@ -237,7 +288,9 @@ def plot_frontier(front, path: str | Path, x: str | None = None, y: str | None =
     Non-dominated points are joined in order of x; dominated points are drawn as
     crosses; the hypervolume and its reference point are given in the title; each point
     is labelled with its setting (constraint level or weights), estimated value as a
-    faint marker beside it.
+    faint marker beside it. Points with intervals (``frontier --ci``) draw them as error
+    bars on the estimated marker, in orange where the interval is unreliable (a
+    one-sided bound as a bar on its side only).
     """
     sources = list(front.sources)
     if len(sources) < 2:
@@ -253,6 +306,8 @@ def plot_frontier(front, path: str | Path, x: str | None = None, y: str | None =
     ey = np.array([p.estimate[y] for p in pts])
     dom = np.array([p.dominated for p in pts])
     ax.scatter(ex, ey, s=18, color="0.7", label="estimated", zorder=1)
+    if any(getattr(p, "ci", None) for p in pts):
+        _frontier_error_bars(ax, pts, x, y, ex, ey)
     for a, b, c, d in zip(ex, ey, jx, jy):
         ax.plot([a, c], [b, d], color="0.85", linewidth=0.8, zorder=0)
     keep = np.flatnonzero(~dom)
@@ -272,3 +327,40 @@ def plot_frontier(front, path: str | Path, x: str | None = None, y: str | None =
 
 
 __all__ = ["plot_frontier", "plot_learning_curves", "plot_surface"]
+
+
+def plot_price_trace(traces: Mapping[str, Mapping[str, np.ndarray]], path: str | Path, title: str = "") -> Path:
+    """The true price and the market-maker's quotes over a day, one panel per trace
+    (thesis fig 5.4). Each trace is :func:`isreplay.worlds.market.episode_trace`'s dict:
+    ``[T]`` ``true_price``, ``bid``, ``ask`` (equal in the basic model: one quote line)
+    and ``profit``; the panel's title is its key with the day's profit."""
+    if not traces:
+        raise IsReplayError("plot_price_trace needs at least one trace")
+    n = len(traces)
+    cols = min(n, 2)
+    rows = (n + cols - 1) // cols
+    fig = Figure(figsize=(_PANEL[0] * cols, 3.2 * rows))
+    axs = np.atleast_1d(fig.subplots(rows, cols, squeeze=False)).ravel()
+    for ax, (name, tr) in zip(axs, traces.items()):
+        true = np.asarray(tr["true_price"], dtype=float)
+        bid, ask = np.asarray(tr["bid"], dtype=float), np.asarray(tr["ask"], dtype=float)
+        t = np.arange(len(true))
+        ax.step(t, true, where="post", color="k", lw=1.4, label="true price")
+        if np.array_equal(bid, ask):
+            ax.step(t, bid, where="post", color="C0", lw=1.2, label="quote")
+        else:
+            ax.fill_between(t, bid, ask, step="post", color="C0", alpha=0.25, lw=0)
+            ax.step(t, bid, where="post", color="C0", lw=1.0, label="bid")
+            ax.step(t, ask, where="post", color="C3", lw=1.0, label="ask")
+        profit = tr.get("profit")
+        ax.set_title(str(name) + ("" if profit is None else f" (profit {float(profit):g})"), fontsize=9)
+        ax.set_xlabel("step")
+        ax.set_ylabel("price")
+        ax.grid(alpha=0.3)
+    for ax in axs[n:]:
+        ax.set_visible(False)
+    axs[0].legend(fontsize=7, loc="best")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
