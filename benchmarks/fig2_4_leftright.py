@@ -17,7 +17,7 @@ empty store writes a policy worth ≥ 95% of 70.093 (exactly) for at least 8 of 
 the held-out check. The curves also show the best policy tried in trials 1..10 and the
 policy used at trial 10.
 
-    python benchmarks/fig2_4_leftright.py [--runs 10] [--first-seed 0] [--trials 50] [--out DIR] [--json]
+    python benchmarks/fig2_4_leftright.py [--quick] [--runs 10] [--first-seed 0] [--trials 50] [--out DIR] [--json]
 """
 
 from __future__ import annotations
@@ -57,7 +57,11 @@ def specs(runs: int, trials: int, first_seed: int = 0) -> list[H.RunSpec]:
 def main(argv=None) -> int:
     parser = H.base_parser(__doc__, runs=10, trials=50)
     parser.add_argument("--first-seed", type=int, default=0, help="first seed (default 0; 100 for the held-out check)")
+    parser.add_argument("--quick", action="store_true", help="the quick tier: 2 runs of 10 trials (options given still win)")
     args = parser.parse_args(argv)
+    if args.quick:
+        parser.set_defaults(runs=2, trials=10)
+        args = parser.parse_args(argv)
     t0 = time.perf_counter()
     seeds = list(range(args.first_seed, args.first_seed + args.runs))
     budgets = [n for n in CLI_BUDGETS if n <= args.trials]

@@ -23,7 +23,7 @@ REINFORCE's result within 500 trials reported beside them (the thesis: 2 of 10 r
 near-optimal in about 500). "Within n" is read two ways: the best policy used in
 trials 1..n, and the policy used at trial n.
 
-    python benchmarks/fig3_4_loadunload.py [--runs 10] [--parts reinforce,external,internal]
+    python benchmarks/fig3_4_loadunload.py [--quick] [--runs 10] [--parts reinforce,external,internal]
         [--trials-reinforce 500] [--trials-external 100] [--trials-internal 50]
         [--reinforce-grid] [--search-tol TOL] [--first-seed S] [--out DIR] [--json]
 
@@ -113,7 +113,12 @@ def main(argv=None) -> int:
                    help="the IS learners' search tolerance (default: search.SEARCH_FTOL)")
     p.add_argument("--first-seed", type=int, default=0,
                    help="the first run's seed (runs use seeds first..first+runs-1; default 0)")
+    p.add_argument("--quick", action="store_true", help="the quick tier: 2 runs; 60 REINFORCE, 20 external, "
+                                                        "15 internal trials (options given still win)")
     args = p.parse_args(argv)
+    if args.quick:
+        p.set_defaults(runs=2, trials_reinforce=60, trials_external=20, trials_internal=15)
+        args = p.parse_args(argv)
     if args.first_seed < 0:
         p.error("--first-seed must be >= 0")
     if args.search_tol is not None and not 0.0 < args.search_tol < 1.0:

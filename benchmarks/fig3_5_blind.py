@@ -12,7 +12,7 @@ trials each needs to reach ≥ 20 deliveries (median over runs; a run that never
 there within its trials counts as beyond the horizon) and the ratio external /
 internal (the thesis reports about 10x).
 
-    python benchmarks/fig3_5_blind.py [--runs 10] [--trials-internal 40] [--trials-external 100]
+    python benchmarks/fig3_5_blind.py [--quick] [--runs 10] [--trials-internal 40] [--trials-external 100]
         [--out DIR] [--json]
 """
 
@@ -43,7 +43,12 @@ def main(argv=None) -> int:
     p.add_argument("--parts", default=",".join(PARTS))
     p.add_argument("--trials-internal", type=int, default=40)
     p.add_argument("--trials-external", type=int, default=100)
+    p.add_argument("--quick", action="store_true", help="the quick tier: 2 runs; 10 internal, 20 external trials "
+                                                        "(options given still win)")
     args = p.parse_args(argv)
+    if args.quick:
+        p.set_defaults(runs=2, trials_internal=10, trials_external=20)
+        args = p.parse_args(argv)
     parts = [s.strip() for s in args.parts.split(",") if s.strip()]
     if any(s not in PARTS for s in parts):
         p.error(f"parts must be among {', '.join(PARTS)}")

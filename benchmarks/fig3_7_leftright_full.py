@@ -6,7 +6,7 @@ policies (uniform in the box); normalised estimator. Each policy used is judged 
 exact expected return; for both settings the greedy optimum of the estimate after 5,
 10 and 50 trials is judged too (for greedy runs, the policy chosen for the next trial).
 
-    python benchmarks/fig3_7_leftright_full.py [--runs 10] [--trials 50] [--out DIR] [--json]
+    python benchmarks/fig3_7_leftright_full.py [--quick] [--runs 10] [--trials 50] [--out DIR] [--json]
 """
 
 from __future__ import annotations
@@ -32,7 +32,12 @@ def specs(runs: int, trials: int) -> list[H.RunSpec]:
 
 
 def main(argv=None) -> int:
-    args = H.base_parser(__doc__, runs=10, trials=50).parse_args(argv)
+    parser = H.base_parser(__doc__, runs=10, trials=50)
+    parser.add_argument("--quick", action="store_true", help="the quick tier: 2 runs of 10 trials (options given still win)")
+    args = parser.parse_args(argv)
+    if args.quick:
+        parser.set_defaults(runs=2, trials=10)
+        args = parser.parse_args(argv)
     t0 = time.perf_counter()
     results = H.run_many(specs(args.runs, args.trials), args.workers)
     wall = time.perf_counter() - t0

@@ -60,6 +60,7 @@ seeds; the claims are also checked seed by seed (``claims_per_seed`` in the JSON
 
     python benchmarks/fig4_3_cooperate.py --methods joint --weights 0.5 --seeds 0 1 2 3 4   # the must-show
     python benchmarks/fig4_3_cooperate.py                    # the figure (every weight; long)
+    python benchmarks/fig4_3_cooperate.py --quick            # weight 0.5; 30 and 20 trials
     python benchmarks/fig4_3_cooperate.py --methods mixture sum --seeds 0 1 2
 """
 
@@ -311,7 +312,13 @@ def parse_args(argv=None):
     p.add_argument("--workers", type=int, default=MAX_WORKERS, help=f"processes (at most {MAX_WORKERS})")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="folder for the PNG and JSON")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
-    return p.parse_args(argv)
+    p.add_argument("--quick", action="store_true", help="the quick tier: weight 0.5; 30 joint/mixture and "
+                                                        "20 sum trials (options given still win)")
+    args = p.parse_args(argv)
+    if args.quick:
+        p.set_defaults(weights=[0.5], trials=30, sum_trials=20)
+        args = p.parse_args(argv)
+    return args
 
 
 def main(argv=None) -> dict:

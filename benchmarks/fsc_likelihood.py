@@ -7,7 +7,7 @@ a loop over time steps). The baseline is the plain forward–backward of thesis 
 written for one trial at a time; it is timed on a subset (``--loop-trials``) and
 extrapolated per trial. Both must agree to 1e-9 (the exit status is 1 otherwise).
 
-    python benchmarks/fsc_likelihood.py [--trials 10000] [--steps 100] [--json]
+    python benchmarks/fsc_likelihood.py [--quick] [--trials 10000] [--steps 100] [--json]
 """
 
 from __future__ import annotations
@@ -120,7 +120,12 @@ def main(argv=None) -> int:
     ap.add_argument("--memory", type=int, default=3, help="memory states")
     ap.add_argument("--repeat", type=int, default=3, help="timings are the best of this many runs")
     ap.add_argument("--json", action="store_true", help="print the results as JSON")
+    ap.add_argument("--quick", action="store_true", help="the quick tier: 2,000 trials, 50 loop trials, best of 1 "
+                                                         "(options given still win)")
     args = ap.parse_args(argv)
+    if args.quick:
+        ap.set_defaults(trials=2_000, loop_trials=50, repeat=1)
+        args = ap.parse_args(argv)
     if min(args.trials, args.steps, args.loop_trials, args.memory, args.repeat) < 1:
         ap.error("--trials, --steps, --loop-trials, --memory and --repeat must be positive")
     r = run(args.trials, args.steps, args.loop_trials, args.memory, repeat=args.repeat)

@@ -10,7 +10,7 @@ Two figures per size: the steady iteration (median of the timed iterations) and 
 amortised iteration, which adds the periodic full refresh of the sampled policies'
 estimates (done when the store doubles, so its cost is spread over n/2 iterations).
 
-    python benchmarks/learn_scaling.py [--sizes 500,1000,2000,4000] [--iterations 5] [--json]
+    python benchmarks/learn_scaling.py [--quick] [--sizes 500,1000,2000,4000] [--iterations 5] [--json]
 """
 
 from __future__ import annotations
@@ -72,7 +72,12 @@ def main() -> None:
     ap.add_argument("--sizes", default="500,1000,2000,4000")
     ap.add_argument("--iterations", type=int, default=5)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="the quick tier: sizes 100, 200, 400; 3 iterations "
+                                                         "(options given still win)")
     args = ap.parse_args()
+    if args.quick:
+        ap.set_defaults(sizes="100,200,400", iterations=3)
+        args = ap.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
     rows = [time_size(n, args.iterations) for n in sizes]
     ns = [r["n"] for r in rows]

@@ -220,7 +220,7 @@ def action_sampler(policy: Policy) -> ActionSampler | None:
 
 @dataclass(frozen=True)
 class Rollouts:
-    """Trials of equal start simulated together: ``observations`` ``[n, T]`` (or
+    """n trials simulated together: ``observations`` ``[n, T]`` (or
     ``[n, T, d]``), ``actions`` ``[n, T]``, ``rewards`` ``[n, T, K]``, and ``lengths``
     ``[n]`` (steps before the episode ended; entries past a trial's length are padding)."""
 
