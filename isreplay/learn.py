@@ -36,7 +36,7 @@ from isreplay.data import Trial, TrialBatch
 from isreplay.errors import IsReplayError, StoreError
 from isreplay.estimators import ReplayData, behaviour_log_likelihoods, logsumexp_rows
 from isreplay.policies import DEFAULT_FLOOR, Policy
-from isreplay.search import SEARCH_FTOL, ConvergenceWarning, optimize_policy, sampled_value
+from isreplay.search import SEARCH_FTOL, ConvergenceWarning, optimize_policy, per_decision_applies, sampled_value
 from isreplay.simulate import Interrupted, run_trial
 from isreplay.store import Store, policy_id_for
 
@@ -151,6 +151,24 @@ def _stalled(data: ReplayData, source: int, estimate: float | None, window: int)
 #: n = 30: 10/10, 39/40; n = 50: 10/10, 40/40. c = 1 and 2 gave 7/10 at n = 10, c = 0
 #: (the plain estimate) 7/10 and 19/40.
 FINAL_PESSIMISM = 0.5
+#: Single-source greedy learning (``learn`` without a chooser, normalised) searches, and
+#: chooses what ``--out`` writes, on the per-decision normalised estimate
+#: (:mod:`isreplay.per_decision`; each step's reward weighted by the importance ratio of
+#: its own prefix) instead of the whole-history one (eq. 2.2), where every trial's
+#: behaviour policy is known and the class has prefix likelihoods
+#: (:func:`isreplay.search.per_decision_applies`). The whole-history estimate credits an
+#: action with the return of every later step of the trials that match the whole history,
+#: so the greedy choice chases a few lucky trials (issue 13). Measured (issue 13, seeds
+#: exact): left-right ``learn --policy-class tabular --trials n --out`` ≥ 95 % of the
+#: optimum on 10/10 seeds 0-9 at n = 10, 20, 30, 50 (whole-history: 8, 10, 10, 10) and on
+#: 38/40 held-out seeds 100-139 at n = 10 (24/40), 39/40 at n = 20 and 30 (38/40, 39/40),
+#: 40/40 at n = 50; the tiger
+#: (``fsc``, 2 memory states, 100 trials, seeds 0-4): −15.2, −15.0, −13.5, −13.2, −33.5
+#: (−24.2, −46.6, −14.8, −31.5, −64.8), still not all above always-listen's −10;
+#: load-unload's 2-state controller (fig 3.4) ≥ 12 deliveries within 50 trials on 9/10
+#: seeds, median first trial 29 (whole-history: 8/10, 34). Phased learning
+#: (:func:`learn_phased`: joint, mixture, bounded) stays on the whole-history estimate.
+PER_DECISION = True
 
 
 def pessimistic_score(value: float, sum_sq: float, sigma: float, c: float = FINAL_PESSIMISM) -> float:
@@ -254,13 +272,13 @@ class SampledEstimates:
     since the last full pass (O(n) amortised per trial).
     """
 
-    def __init__(self, source: int, normalized: bool, k: int = CANDIDATES):
-        self.source, self.normalized, self.k = source, normalized, k
+    def __init__(self, source: int, normalized: bool, k: int = CANDIDATES, per_decision: bool = False):
+        self.source, self.normalized, self.k, self.per_decision = source, normalized, k, per_decision
         self.values: dict[int, tuple[float, float]] = {}
         self.last_full = 0
 
     def _estimate(self, data: ReplayData, j: int) -> tuple[float, float]:
-        return sampled_value(data.policies[j], data, self.source, self.normalized)
+        return sampled_value(data.policies[j], data, self.source, self.normalized, self.per_decision)
 
     def refresh(self, data: ReplayData, candidates: list[int]) -> dict[int, tuple[float, float]]:
         n = data.n_trials
@@ -422,6 +440,7 @@ def learn(
     stall_window: int | None = STALL_WINDOW,
     search_tol: float = SEARCH_FTOL,
     final_pessimism: float | None = FINAL_PESSIMISM,
+    per_decision: bool = PER_DECISION,
 ) -> LearnResult:
     """Run the importance-sampling learning loop until ``store`` holds ``n_trials`` trials.
 
@@ -451,6 +470,10 @@ def learn(
         runs again. ``None`` or 0 disables it.
       search_tol: the single-source search's relative stopping tolerance
         (:data:`isreplay.search.SEARCH_FTOL`; ``ftol`` of :func:`optimize_policy`).
+      per_decision: single-source greedy search with the normalised estimator: search and
+        choose on the per-decision normalised estimate (:data:`PER_DECISION`, the default)
+        where :func:`isreplay.search.per_decision_applies`, else on eq. 2.2's; the
+        estimates in :class:`Iteration` are then per-decision ones.
       final_pessimism: what the result reports as ``best`` (``learn --out``), chosen on
         the final store with its last trial: with one source, :func:`final_choice` with
         this c (:data:`FINAL_PESSIMISM`; ``None``: the greedy optimum of the final store);
@@ -459,7 +482,9 @@ def learn(
     with learner_lock(store):
         data = store.load()
         inc = IncrementalReplay(data)
-        sampled = SampledEstimates(source, normalized)
+        # trials appended here all have their policy's spec, so the store's start decides
+        per_decision = bool(per_decision and normalized and per_decision_applies(data, template))
+        sampled = SampledEstimates(source, normalized, per_decision=per_decision)
 
         def greedy_search(d: ReplayData):
             """The greedy search on ``d`` from the best sampled start, and the sampled estimates."""
@@ -469,7 +494,8 @@ def learn(
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ConvergenceWarning)
                 res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max,
-                                      sampled_values=values, floor=floor, ftol=search_tol)
+                                      sampled_values=values, floor=floor, ftol=search_tol,
+                                      per_decision=per_decision)
             return res, values
 
         result = LearnResult(n_trials=data.n_trials)
@@ -641,7 +667,8 @@ def learn_phased(
     phase (:attr:`Iteration.phase`). The result's ``best`` is the last phase's final
     choice, made on the final store (:func:`learn`); ``until_stable`` applies to the
     last phase only. ``options`` go to :func:`learn` (``source``, ``choose`` and
-    ``flat_sources`` come from each phase). A chooser with an ``explore_below``
+    ``flat_sources`` come from each phase; ``per_decision`` defaults to False: the
+    source phases search the whole-history estimate the joint climb uses). A chooser with an ``explore_below``
     attribute (:class:`isreplay.api.PolicyChooser`, which draws random policies while
     the source it drives is flat) is told the phase's end, so it explores in the loop
     only and never for the final choice.
@@ -670,6 +697,10 @@ def learn_phased(
                 progress(it)
 
         kw = dict(options)
+        # the joint climb (and bounded search) is on the whole-history estimate: so are the
+        # source phases that feed it (per-decision source phases left cooperate's joint run
+        # on the 50/50 mixture, issue 13)
+        kw.setdefault("per_decision", False)
         if phase.choose is None:
             kw["source"] = phase.source if phase.source is not None else kw.get("source", 0)
         if phase.flat_sources == ():  # the chooser explores flat estimates itself

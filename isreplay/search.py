@@ -12,7 +12,10 @@ during a line search is projected into the feasible region. Box constraints
 
 :func:`optimize_policy` applies it to the estimate of one policy class, starting from
 the previously sampled policy with the best estimate, optionally restricted to the
-region where the variance proxy Σ w̃² ≤ θ (controlled search, §3.3).
+region where the variance proxy Σ w̃² ≤ θ (controlled search, §3.3), on the
+whole-history estimate (eqs. 2.1/2.2) or on the per-decision normalised one
+(:mod:`isreplay.per_decision`), whose gradient takes one forward–backward pass per trial
+(:func:`prefix_weighted_grad`).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from isreplay.data import TrialBatch
 from isreplay.errors import EstimationError, PolicyError
 from isreplay.estimators import Estimate, MixtureEstimator, ReplayData, estimate_value_and_grad
 from isreplay.policies.base import DEFAULT_FLOOR, Constraints, Policy
@@ -269,6 +273,188 @@ class SearchResult:
         return d
 
 
+# --------------------------------------------------------------------------- per-decision objective
+def prefix_index(offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(steps, prefix_offsets)``: the flat step indices of every prefix of every trial,
+    trial by trial and shortest first (prefix t of trial i is its steps 0..t), and the
+    offsets of those prefixes as trials of a batch; prefix k ends at flat step k."""
+    lengths = np.diff(offsets).astype(np.int64)
+    plen = np.concatenate([np.arange(1, n + 1) for n in lengths]) if len(lengths) else np.zeros(0, np.int64)
+    poff = np.concatenate([[0], np.cumsum(plen)]).astype(np.int64)
+    starts = np.repeat(offsets[:-1], lengths)
+    steps = np.repeat(starts, plen) + (np.arange(int(poff[-1])) - np.repeat(poff[:-1], plen))
+    return steps, poff
+
+
+def prefix_batch(batch: TrialBatch) -> TrialBatch:
+    """Every prefix of every trial of ``batch`` as a trial of its own (one per step, in the
+    batch's step order), for the gradients ∂ log A_t(h, π)/∂θ of per-decision weights."""
+    steps, poff = prefix_index(batch.offsets)
+    return TrialBatch(batch.observations[steps], batch.actions[steps], batch.rewards[steps], poff,
+                      batch.n_actions, batch.n_observations, batch.sources)
+
+
+def per_decision_normalized_grad(log_w: np.ndarray, rewards: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """``[N]`` ∂R̂/∂ log w_{i,t} of the per-decision normalised estimate
+    R̂ = Σ_t Σ_i w_{i,t} r_{i,t} / D_t, D_t = Σ_i w_{i,t} (ended trials keep their last
+    weight in D_t; :func:`isreplay.per_decision.per_decision_normalized`), one source
+    (``rewards`` ``[N]``): w̃_{i,t} (r_{i,t} − μ_t) for a live step, with μ_t the step's
+    normalised mean reward, and at a trial's last step also −w̃ Σ_{t' ≥ T_i} μ_t'/D_t'·w."""
+    from isreplay.per_decision import absorbed_log_totals, final_log_weights, step_positions
+
+    log_d1, _ = absorbed_log_totals(log_w, offsets, 1.0)
+    pos = step_positions(offsets)
+    t_max = len(log_d1)
+    with np.errstate(invalid="ignore", over="ignore"):
+        wt = np.exp(log_w - log_d1[pos])
+    wt = np.where(np.isfinite(wt), wt, 0.0)
+    mu = np.bincount(pos, weights=wt * rewards, minlength=t_max)
+    coef = wt * (rewards - mu[pos])
+    lengths = np.diff(offsets)
+    ended = np.flatnonzero((lengths < t_max) & (lengths > 0))
+    if len(ended):
+        with np.errstate(over="ignore", invalid="ignore"):
+            tail = np.concatenate([np.cumsum((mu * np.exp(-log_d1))[::-1])[::-1], [0.0]])  # Σ_{t' ≥ t} μ/D
+        f = final_log_weights(log_w, offsets)[ended]
+        last = offsets[1:][ended] - 1
+        coef[last] -= np.exp(f) * tail[lengths[ended]]
+    return np.where(np.isfinite(coef), coef, 0.0)
+
+
+def per_decision_normalized_value(log_w: np.ndarray, rewards: np.ndarray, offsets: np.ndarray,
+                                  sum_sq: bool = False) -> tuple[float, float]:
+    """(R̂, Σ w̃² at the worst step or NaN) of the per-decision normalised estimate of one
+    source, the value alone (:func:`isreplay.per_decision.per_decision_normalized` without
+    its standard error): R̂ = Σ_t Σ_i w_{i,t} r_{i,t} / D_t; NaN where every whole-history
+    weight is zero."""
+    from isreplay.per_decision import absorbed_log_totals, step_positions
+
+    if int(offsets[-1]) == 0:
+        return 0.0, float(1.0 / max(len(offsets) - 1, 1))
+    log_d1, _ = absorbed_log_totals(log_w, offsets, 1.0)
+    if log_d1[-1] == -np.inf:
+        return float("nan"), float("nan")
+    with np.errstate(invalid="ignore", over="ignore"):
+        value = float(np.exp(log_w - log_d1[step_positions(offsets)]) @ rewards)
+    ssq = float("nan")
+    if sum_sq:
+        log_d2, _ = absorbed_log_totals(log_w, offsets, 2.0)
+        ssq = float(np.exp(np.max(log_d2 - 2 * log_d1)))
+    return value, ssq
+
+
+def per_decision_value(policy: Policy, data: ReplayData, source: int) -> tuple[float, float]:
+    """(per-decision normalised estimate of one source, Σ w̃² at its worst step); NaNs if
+    degenerate (:class:`isreplay.per_decision.PerDecisionEstimator`)."""
+    from isreplay.per_decision import PerDecisionEstimator
+
+    r = PerDecisionEstimator(True).result(policy, data)
+    if r.degenerate or not np.isfinite(r.value[source]):
+        return (float("nan"), float("nan"))
+    return (float(r.value[source]), float(r.sum_sq_weights))
+
+
+def fsc_prefix_weighted_grad(policy, batch: TrialBatch, coef: np.ndarray) -> np.ndarray:
+    """``[d]`` Σ_i Σ_t coef_{i,t} ∂ log A_t(hⁱ, π)/∂θ for a finite-state controller, in one
+    forward–backward pass per trial (``coef`` flat ``[N]`` as the batch's steps).
+
+    The scaled forward variables of a prefix are those of the whole history, and the
+    backward recursion of thesis §3.1.3 is linear in its start, so the backward
+    variables of the weighted sum of prefixes start from 0 and take coef_t·1 at each
+    step t on the way down: β_t = coef_t + Σ_{m'} π_m(x_t, m, m') π_a(x_{t+1}, m', a_{t+1})
+    β_{t+1}(m') / c_{t+1}; the partials are then those of
+    :func:`isreplay.policies.fsc.fsc_log_likelihood_grad` with these β."""
+    from isreplay.policies.fsc import _Transitions, _chunks, _safe, fsc_forward
+
+    ap, pm, p0 = policy.action_probs, policy.memory_probs, policy.initial_memory
+    x_n, m_n, a_n = ap.shape
+    mm = m_n * m_n
+    obs, act, mask = batch.padded
+    g_a, g_m, g_0 = np.zeros((x_n, a_n, m_n)), np.zeros((x_n, mm)), np.zeros(m_n)
+    for idx in _chunks(batch.lengths, m_n * m_n + m_n):
+        n = len(idx)
+        t_max = int(batch.lengths[idx].max(initial=0))
+        if t_max == 0:
+            continue
+        o, a, k = (v[idx, :t_max].T for v in (obs, act, mask))  # [T, n]
+        w = np.zeros((t_max, n))
+        tt, jj = np.nonzero(k)
+        w[tt, jj] = coef[batch.offsets[idx][jj] + tt]
+        emis = ap[o, :, a]
+        pred, alpha, c = fsc_forward(np.broadcast_to(p0, (n, m_n)), emis, pm, o, k)
+        with np.errstate(divide="ignore"):
+            possible = np.isfinite(np.log(c).sum(axis=0))
+        trans = _Transitions(pm, n)
+        beta = np.zeros((n, m_n))
+        bc = beta
+        for t in range(t_max - 1, -1, -1):
+            live = k[t] & possible
+            beta = beta + np.where(live, w[t], 0.0)[:, None]
+            bc = np.where(live[:, None], beta / _safe(c[t])[:, None], 0.0)
+            np.add.at(g_a, (o[t], a[t]), pred[t] * bc)
+            if t > 0:
+                eb = emis[t] * bc
+                xi = alpha[t - 1][:, :, None] * eb[:, None, :]
+                np.add.at(g_m, o[t - 1], xi.reshape(n, mm))
+                beta = trans.backward(eb, o[t - 1])
+        g_0 += (emis[0] * bc).sum(axis=0)
+    return np.concatenate([g_a.transpose(0, 2, 1).ravel(), g_m.ravel(), g_0])
+
+
+def prefix_weighted_grad(policy: Policy, data: ReplayData, coef: np.ndarray) -> np.ndarray:
+    """``[d]`` Σ_i Σ_t coef_{i,t} ∂ log A_t(hⁱ, π)/∂θ: for a controller in one
+    forward–backward pass (:func:`fsc_prefix_weighted_grad`); for a reactive policy
+    (tables, factored tables, Boltzmann) from per-step gradients, each step weighted by
+    the coefficients of every prefix that contains it (Σ_{t' ≥ t} coef_{i,t'});
+    otherwise from every prefix as a trial of its own (:func:`prefix_batch`)."""
+    from isreplay.policies import BoltzmannPolicy, FactoredPolicy, FSCPolicy, TabularPolicy
+
+    batch = data.batch
+    if isinstance(policy, FSCPolicy):
+        return fsc_prefix_weighted_grad(policy, batch, coef)
+    if isinstance(policy, (TabularPolicy, FactoredPolicy, BoltzmannPolicy)):
+        total = np.cumsum(coef[::-1])[::-1]
+        ends = np.concatenate([batch.offsets[1:], [batch.n_steps_total]])[np.repeat(
+            np.arange(batch.n_trials), batch.lengths)]
+        per_step = total - np.concatenate([total, [0.0]])[ends]  # Σ_{t' ≥ t} coef_{i,t'}
+        if isinstance(policy, TabularPolicy):  # ∂ log π(x, a)/∂π(x, a) = 1/π(x, a): one bincount, O(N)
+            probs = policy.params.ravel()
+            cell = batch.observations.astype(np.int64) * batch.n_actions + batch.actions
+            w = np.bincount(cell, weights=per_step, minlength=probs.size)
+            return np.divide(w, probs, out=np.zeros_like(w), where=w != 0)
+        steps = TrialBatch(batch.observations, batch.actions, batch.rewards,
+                           np.arange(batch.n_steps_total + 1, dtype=np.int64), batch.n_actions,
+                           batch.n_observations, batch.sources)
+        _, g = policy.log_likelihood_grad(steps)
+        return per_step @ g
+    _, g = policy.log_likelihood_grad(_cached_prefix_batch(data))
+    return coef @ g
+
+
+def per_decision_applies(data: ReplayData, template: Policy) -> bool:
+    """Whether a search of ``template``'s class can use the per-decision estimate on
+    ``data``: the class has prefix likelihoods and every trial its behaviour policy's spec
+    (the store keeps only whole-trial sums of logged propensities)."""
+    has_prefix = type(template).prefix_log_likelihood is not Policy.prefix_log_likelihood
+    return bool(has_prefix and not np.any(data.propensity_trials))
+
+
+_PREFIX_BATCHES: "dict[int, tuple[object, TrialBatch]]" = {}
+
+
+def _cached_prefix_batch(data: ReplayData) -> TrialBatch:
+    import weakref
+
+    key = id(data)
+    hit = _PREFIX_BATCHES.get(key)
+    if hit is not None and hit[0]() is data:
+        return hit[1]
+    _PREFIX_BATCHES.clear()  # one store at a time (the learning loop's latest)
+    pb = prefix_batch(data.batch)
+    _PREFIX_BATCHES[key] = (weakref.ref(data), pb)
+    return pb
+
+
 @dataclass
 class EstimateObjective:
     """θ ↦ the estimate of one source for ``template.with_params(θ)`` (and its gradient).
@@ -283,12 +469,15 @@ class EstimateObjective:
     normalized: bool = True
     theta_max: float | None = None
     weights: np.ndarray | None = None  # optional weights over sources (weighted sum)
+    per_decision: bool = False  # the per-decision normalised estimate (one source, no weights)
 
     def __call__(self, theta: np.ndarray, need_grad: bool = True) -> tuple[float, np.ndarray | None]:
         try:
             pol = self.template.with_params(theta)
         except PolicyError:
             return -math.inf, None
+        if self.per_decision:
+            return self._per_decision(pol, need_grad)
         if not need_grad:  # line-search points: the value alone, from the weight sums
             sums = MixtureEstimator(self.normalized).weight_sums(pol, self.data)
             if sums.degenerate or (self.theta_max is not None and sums.sum_sq_normalized() > self.theta_max):
@@ -305,9 +494,28 @@ class EstimateObjective:
             return -math.inf, None
         return f, g
 
+    def _per_decision(self, pol: Policy, need_grad: bool) -> tuple[float, np.ndarray | None]:
+        from isreplay.per_decision import prefix_log_density
 
-def sampled_value(policy: Policy, data: ReplayData, source: int, normalized: bool = True) -> tuple[float, float]:
-    """(estimate of one source, Σ w̃² of the normalised weights) for a policy; NaNs if degenerate."""
+        batch = self.data.batch
+        density = prefix_log_density(self.data)
+        log_w = pol.prefix_log_likelihood(batch) - density
+        rewards = np.asarray(batch.rewards[:, self.source], dtype=float)
+        f, ssq = per_decision_normalized_value(log_w, rewards, batch.offsets, self.theta_max is not None)
+        if not np.isfinite(f) or (self.theta_max is not None and ssq > self.theta_max):
+            return -math.inf, None
+        if not need_grad:
+            return f, None
+        coef = per_decision_normalized_grad(log_w, rewards, batch.offsets)
+        return f, prefix_weighted_grad(pol, self.data, coef)
+
+
+def sampled_value(policy: Policy, data: ReplayData, source: int, normalized: bool = True,
+                  per_decision: bool = False) -> tuple[float, float]:
+    """(estimate of one source, Σ w̃² of the normalised weights) for a policy; NaNs if degenerate.
+    ``per_decision``: the per-decision normalised estimate (:func:`per_decision_value`)."""
+    if per_decision:
+        return per_decision_value(policy, data, source)
     sums = MixtureEstimator(normalized).weight_sums(policy, data)
     if sums.degenerate:
         return (float("nan"), float("nan"))
@@ -336,6 +544,7 @@ def optimize_policy(
     sampled_values: dict[int, tuple[float, float]] | None = None,
     max_iter: int = 100,
     ftol: float = SEARCH_FTOL,
+    per_decision: bool = False,
 ) -> SearchResult:
     """Greedy search (§2.6) of ``template``'s class on the estimate of one source.
 
@@ -343,21 +552,28 @@ def optimize_policy(
     same class with the best estimate (``sampled_values`` may supply those estimates,
     ``{policy index: (value, Σ w̃²)}``, e.g. kept up to date by the learning loop);
     with ``theta_max`` only policies with Σ w̃² ≤ θ count, and when no sampled policy
-    qualifies the best sampled policy is reused as is (§3.3).
+    qualifies the best sampled policy is reused as is (§3.3). ``per_decision``: search the
+    per-decision normalised estimate (``normalized`` is then ignored; Σ w̃² is the worst
+    step's, :class:`isreplay.per_decision.PerDecisionEstimator`).
     """
     if isinstance(source, str):
         if source not in data.batch.sources:
             raise EstimationError(f"unknown source {source!r} (sources: {', '.join(data.batch.sources)})")
         source = data.batch.sources.index(source)
-    estimator = MixtureEstimator(normalized=normalized)
-    objective = EstimateObjective(data, template, source, normalized, theta_max)
+    if per_decision:
+        from isreplay.per_decision import PerDecisionEstimator
+
+        estimator = PerDecisionEstimator(True)
+    else:
+        estimator = MixtureEstimator(normalized=normalized)
+    objective = EstimateObjective(data, template, source, normalized, theta_max, per_decision=per_decision)
     constraints = template.constraints(floor)
     start_label = "given policy"
     reuse = None
     if start is None:
         cands = sampled_starts(data, template)
         if sampled_values is None:
-            sampled_values = {j: sampled_value(data.policies[j], data, source, normalized) for j in cands}
+            sampled_values = {j: sampled_value(data.policies[j], data, source, normalized, per_decision) for j in cands}
         allowed = set(cands)
         vals = {j: v for j, v in sampled_values.items() if j in allowed and np.isfinite(v[0])}
         ok = {j: v for j, v in vals.items() if theta_max is None or v[1] <= theta_max}

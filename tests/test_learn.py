@@ -93,7 +93,8 @@ def test_search_tol_is_the_loops_search_tolerance(tmp_path):
         data = store.load()
         r = learn(env, store, TabularPolicy.uniform(2, 2), 3, seed=4, search_tol=tol, random_policy=sampler)
         assert r.iterations[0].estimate is not None  # optimised, not explored
-        want = optimize_policy(data, TabularPolicy.uniform(2, 2), ftol=tol).policy
+        # the loop's single-source search is on the per-decision estimate (learn.PER_DECISION)
+        want = optimize_policy(data, TabularPolicy.uniform(2, 2), ftol=tol, per_decision=True).policy
         np.testing.assert_allclose(r.iterations[0].policy.params, want.params, atol=1e-12)
         chosen[tol] = r.iterations[0].policy.params
     assert not np.allclose(chosen[0.5], chosen[1e-9], atol=1e-3)
@@ -276,7 +277,9 @@ def test_a_stalled_loop_tries_each_neighbour_once(tmp_path):
     from isreplay.policies import FSCPolicy
 
     env, store, _, rng, _ = _trap_store(tmp_path)
-    r = learn(env, store, FSCPolicy.random(5, 2, 2, rng), 40, seed=0, stall_window=2)
+    # on the whole-history estimate, which stalls on these controllers (the per-decision
+    # default leaves the trap with fewer neighbour trials)
+    r = learn(env, store, FSCPolicy.random(5, 2, 2, rng), 40, seed=0, stall_window=2, per_decision=False)
     tried = [it.policy.params for it in r.iterations if it.explored]
     assert len(tried) >= 8  # drawn with replacement from ~21, eight or more would repeat in most runs
     for i in range(len(tried)):
