@@ -15,6 +15,9 @@ from isreplay.policies.features import FeatureMap, get_feature_map
 
 #: The thesis confines the weights to the box [-2, 2]^F (§3.2.2).
 DEFAULT_BOUND = 2.0
+#: Discrete feature maps with at most this many numbers X·A·F are scored from a batch's
+#: (x, a) counts (:meth:`BoltzmannPolicy.log_likelihood`) rather than step by step.
+_COUNTS_PATH_ENTRIES = 1 << 20
 
 
 def boltzmann_log_probs(phi: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -139,8 +142,23 @@ class BoltzmannPolicy(Policy):
         return np.exp(self.log_probabilities(observations))
 
     # ------------------------------------------------------------------ likelihood
+    @cached_property
+    def _log_table(self) -> np.ndarray | None:
+        """log π(x, a) ``[X, A]`` for a small discrete feature map (``None`` otherwise): the
+        likelihood of a batch is then Σ_{x,a} N_h(x, a) log π(x, a) from its counts, one
+        product instead of the features of every step (what a table does)."""
+        fm = self._features
+        x = fm.n_observations
+        if x is None or x * fm.n_actions * max(fm.n_features, 1) > _COUNTS_PATH_ENTRIES:
+            return None
+        return self.log_probabilities(np.arange(x))
+
     def log_likelihood(self, batch: TrialBatch) -> np.ndarray:
         self._check_batch(batch)
+        if self._log_table is not None:
+            from isreplay.policies.tabular import counts_log_likelihood
+
+            return counts_log_likelihood(batch, self._log_table.ravel())
         logp = self.log_probabilities(batch.observations)
         steps = logp[np.arange(batch.n_steps_total), batch.actions]
         return segment_sum(steps, batch.offsets)
@@ -156,6 +174,12 @@ class BoltzmannPolicy(Policy):
     def log_likelihood_grad(self, batch: TrialBatch) -> tuple[np.ndarray, np.ndarray]:
         """(log A, Σ_t [φ_{x_t,a_t} − Σ_{a'} π(x_t, a') φ_{x_t,a'}]) per trial (thesis §3.2.1)."""
         self._check_batch(batch)
+        if self._log_table is not None:  # per (x, a): the score φ(x, a) − Σ π(x, a') φ(x, a'), weighted by counts
+            phi = self._features.features(np.arange(self._features.n_observations))
+            score = phi - np.einsum("xa,xaf->xf", np.exp(self._log_table), phi)[:, None, :]
+            counts = batch.counts_matrix()
+            loglik = np.asarray(counts @ self._log_table.ravel()).ravel()
+            return loglik, np.asarray(counts @ score.reshape(-1, score.shape[-1]))
         phi = self._features.features(batch.observations)
         logp = boltzmann_log_probs(phi, self._weights)
         rows = np.arange(batch.n_steps_total)
@@ -173,6 +197,12 @@ class BoltzmannPolicy(Policy):
             groups.setdefault(id(p._features), []).append(j)
         rows = np.arange(batch.n_steps_total)
         for idx in groups.values():
+            if policies[idx[0]]._log_table is not None:  # counts x the stacked log tables
+                from isreplay.policies.tabular import counts_log_likelihood
+
+                table = np.stack([policies[j]._log_table.ravel() for j in idx], axis=1)
+                out[:, idx] = counts_log_likelihood(batch, table)
+                continue
             phi = policies[idx[0]]._features.features(batch.observations)
             w = np.stack([policies[j]._weights for j in idx], axis=1)
             logp = boltzmann_log_probs(phi, w)[rows, batch.actions]

@@ -413,3 +413,27 @@ __all__ = [
     "register_feature_map",
     "resolve_feature_name",
 ]
+
+
+# ---------------------------------------------------------------------- market-maker (thesis §5.2.3)
+def _market_obs(x: np.ndarray) -> np.ndarray:
+    """ψ(x) = (1, imbalance) for the clipped-imbalance observation x = imbalance + 3 (0..6)."""
+    return np.stack([np.ones(len(x)), x.astype(float) - 3.0], axis=1)
+
+
+#: The four features of thesis §5.2.3 for the basic market world's imbalance observation:
+#: "1 and the imbalance if the action was to lower the price", "1 and the imbalance if the
+#: action was to raise the price", otherwise 0 (hold is the reference action, φ = 0):
+#: φ(x, lower) = (1, i, 0, 0), φ(x, hold) = 0, φ(x, raise) = (0, 0, 1, i).
+MARKET = ProductFeatureMap(
+    name="market",
+    observation_features=_market_obs,
+    n_observation_features=2,
+    action_features=np.array([[1.0, 0.0], [0.0, 0.0], [0.0, 1.0]]),  # lower, hold, raise
+    n_observations=7,
+    # a threshold policy is a step in the imbalance: near-deterministic steps need
+    # weights of several units (logit 5 - 10 i), out of reach in the default [-2, 2] box
+    weight_bound=10.0,
+)
+FEATURE_MAPS[MARKET.name] = MARKET
+__all__.append("MARKET")

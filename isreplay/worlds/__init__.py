@@ -43,6 +43,8 @@ WORLDS: dict[str, str] = {
     "isreplay/Cooperate-v0": "cooperate world, two reward sources, T=20 (thesis §4.2.3)",
     "isreplay/RobotCollision-v0": "robot collision world, continuous (x, y), goal vs collisions, T=20 (thesis §4.3.2)",
     "isreplay/Tiger-v0": "tiger problem, noisy POMDP, listen -1 or open +10/-100; T=10 (Kaelbling et al. 1998)",
+    "isreplay/Market-v0": "market-maker, basic model: one quote, profit at the close; kwargs noise, observation (thesis §5.2)",
+    "isreplay/MarketSpread-v0": "market-maker, spread model: bid/ask with reflex, sources profit and spread (thesis §5.3)",
 }
 
 #: The registered worlds with a finite model (``finite_model`` and exact evaluation work).
@@ -63,6 +65,8 @@ _ENTRY_POINTS: dict[str, str] = {
     "isreplay/Cooperate-v0": "isreplay.worlds.cooperate:CooperateEnv",
     "isreplay/RobotCollision-v0": "isreplay.worlds.robot:RobotCollisionEnv",
     "isreplay/Tiger-v0": "isreplay.worlds.tiger:TigerEnv",
+    "isreplay/Market-v0": "isreplay.worlds.market:MarketEnv",
+    "isreplay/MarketSpread-v0": "isreplay.worlds.market:MarketSpreadEnv",
 }
 
 
