@@ -14,9 +14,9 @@ SARSA its ε-greedy behaviour table, and the greedy table of its Q) is computed 
 market chain, and the returns are smoothed over 50 trials; fig 5.4 (one day of the
 table policies that ran trials 1, 500, 750 and the last, true price against quote) is
 drawn from the table run. Printed: the exact profit at
-trials 100, 250, 500, 1000, … per method, and the largest drop of SARSA's behaviour
-after it first came within 5 of the best threshold (the thesis: SARSA "can become
-unstable later"). Saved: ``fig5_3_curves.png``, ``fig5_4_trace.png`` and ``fig5_3_curves.json`` under
+trials 100, 250, 500, 1000, … per method, and how far SARSA's greedy table falls after
+it first came within 2 of the best threshold (the thesis: SARSA "can become unstable
+later"). Saved: ``fig5_3_curves.png``, ``fig5_4_trace.png`` and ``fig5_3_curves.json`` under
 ``--out``.
 
     python benchmarks/fig5_3_curves.py
@@ -166,14 +166,16 @@ def main(argv=None) -> int:
     best = C.best_thresholds([NOISE])[NOISE][1]
     seconds = time.perf_counter() - t0
     sarsa = next(r for r in results if r["cls"] == "sarsa")
-    ks = sorted(int(k) for k in sarsa["curve"])
-    close = [k for k in ks if sarsa["curve"][k] >= best - 5]
-    drop = None
+    g = sarsa["greedy_curve"]
+    ks = sorted(int(k) for k in g)
+    close = [k for k in ks if g[k] >= best - 2]
+    drop, dips = None, []
     if close:
-        after = [sarsa["curve"][k] for k in ks if k >= close[0]]
-        drop = float(best - min(after))
-    record = {"results": results, "best_threshold": best, "sarsa_first_within_5": close[0] if close else None,
-              "sarsa_worst_after": drop, "seconds": seconds}
+        after = [k for k in ks if k >= close[0]]
+        drop = float(best - min(g[k] for k in after))
+        dips = [k for k in after if g[k] < best - 20]
+    record = {"results": results, "best_threshold": best, "sarsa_greedy_first_within_2": close[0] if close else None,
+              "sarsa_greedy_worst_after": drop, "sarsa_greedy_dips_after": dips, "seconds": seconds}
     png = plot(results, best, args.out / "fig5_3_curves.png")
     trace_png = plot_traces(next(r for r in results if r["cls"] == "table"), args.out / "fig5_4_trace.png")
     H.write_json(record, args.out / "fig5_3_curves.json")
@@ -193,10 +195,11 @@ def main(argv=None) -> int:
         H.print_table(["method"] + [f"trial {m}" for m in marks] + ["final (--out / greedy)"], rows,
                       title=f"fig 5.3: exact expected profit of the policy run (noise 0.2; best threshold {best:.2f})")
         if close:
-            print(f"SARSA's behaviour first within 5 of the best at trial {close[0]}; worst after that: "
-                  f"{best - drop:.1f} ({drop:.1f} below the best)")
+            print(f"SARSA's greedy table first within 2 of the best at trial {close[0]}; after that its worst is "
+                  f"{best - drop:.1f} ({drop:.1f} below the best), more than 20 below at {len(dips)} of "
+                  f"{len([k for k in ks if k >= close[0]])} checkpoints (trials {dips[:8]}{' ...' if len(dips) > 8 else ''})")
         else:
-            print("SARSA's behaviour never came within 5 of the best threshold")
+            print("SARSA's greedy table never came within 2 of the best threshold")
         print(f"saved {png} and {trace_png}")
     print(f"run time {seconds:.1f} s")
     return 0

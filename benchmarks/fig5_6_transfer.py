@@ -39,7 +39,7 @@ def learned_policies(args) -> dict:
         for r in rec["runs"]:
             key = (r["job"]["cls"], round(float(r["job"]["noise"]), 1))
             if key[1] in TRAIN and key[0] in args.classes and key not in out:
-                out[key] = r["policy"]
+                out[key] = r.get("policy_json") or r["policy"]
         missing = [(c, n) for c in args.classes for n in TRAIN if (c, n) not in out]
         if missing:
             raise SystemExit(f"{args.from_} has no run for {missing}")
@@ -54,6 +54,12 @@ def learned_policies(args) -> dict:
     for r in C.run_all(jobs, args.workers, note=note, cost=C.job_cost):
         out[(r.job.cls, r.job.noise)] = r.policy
     return out
+
+
+def _spec(policy) -> dict:
+    import json
+
+    return json.loads(policy) if isinstance(policy, str) else policy
 
 
 def plot(table: dict, bounds: dict, path: Path) -> Path:
@@ -116,9 +122,9 @@ def main(argv=None) -> int:
         a, b = table[(cls, TRAIN[0])], table[(cls, TRAIN[1])]
         differs[cls] = {"low_policy_better_at_low": a[TRAIN[0]] > b[TRAIN[0]],
                         "high_policy_better_at_high": b[TRAIN[1]] > a[TRAIN[1]],
-                        "identical": policies[(cls, TRAIN[0])] == policies[(cls, TRAIN[1])]}
-    record = {"profits": {f"{c}@{n}": v for (c, n), v in table.items()}, "policies": {f"{c}@{n}": v for (c, n), v in
-              policies.items()}, "best_threshold": bounds, "differs": differs, "seconds": seconds,
+                        "identical": _spec(policies[(cls, TRAIN[0])]) == _spec(policies[(cls, TRAIN[1])])}
+    record = {"profits": {f"{c}@{n}": v for (c, n), v in table.items()},
+              "policies": {f"{c}@{n}": _spec(v) for (c, n), v in policies.items()}, "best_threshold": bounds, "differs": differs, "seconds": seconds,
               "source": str(args.from_) if args.from_ else "learned here"}
     png = plot(table, bounds, args.out / "fig5_6_transfer.png")
     H.write_json(record, args.out / "fig5_6_transfer.json")

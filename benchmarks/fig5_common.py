@@ -214,13 +214,30 @@ def best_thresholds(noises: Sequence[float]) -> dict[float, tuple[str, float]]:
     return out
 
 
-def policy_of(spec: dict) -> Any:
+def policy_of(spec: dict | str) -> Any:
+    """A policy from its spec, or from the spec's JSON text (full precision, as
+    :func:`run_record` keeps it). A spec whose numbers were rounded (the benchmarks'
+    JSON keeps 6 digits) has its distributions renormalised first."""
+    import json
+
     from isreplay.policies import policy_from_spec
 
+    if isinstance(spec, str):
+        return policy_from_spec(json.loads(spec))
+    spec = dict(spec)
+    for key in ("probs", "action_probs", "memory_probs", "initial_memory"):
+        if key in spec:
+            a = np.asarray(spec[key], dtype=float)
+            spec[key] = (a / a.sum(axis=-1, keepdims=True)).tolist()
     return policy_from_spec(spec)
 
 
 def run_record(r: Run) -> dict:
+    """The JSON form of a run; ``policy_json`` is the policy's spec as JSON text, so that
+    its numbers keep every digit through the benchmarks' rounding JSON writer."""
+    import json
+
     d = asdict(r)
     d["job"] = asdict(r.job)
+    d["policy_json"] = json.dumps(r.policy)
     return d
