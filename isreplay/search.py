@@ -436,7 +436,22 @@ def per_decision_applies(data: ReplayData, template: Policy) -> bool:
     ``data``: the class has prefix likelihoods and every trial its behaviour policy's spec
     (the store keeps only whole-trial sums of logged propensities)."""
     has_prefix = type(template).prefix_log_likelihood is not Policy.prefix_log_likelihood
-    return bool(has_prefix and not np.any(data.propensity_trials))
+    if not (has_prefix and not np.any(data.propensity_trials)):
+        return False
+    return not terminal_rewards_only(data.batch)
+
+
+def terminal_rewards_only(batch: TrialBatch) -> bool:
+    """True when every trial has the same length and earns only at its last step: then
+    the per-decision normalised estimate is eq. 2.2 exactly (its only non-zero term is
+    the last step's, weighted by the whole history), so the cheaper eq. 2.2 serves
+    (e.g. the market worlds, whose profit is paid at the close)."""
+    lengths = batch.lengths
+    if batch.n_trials == 0 or np.any(lengths != lengths[0]):
+        return False
+    last = np.zeros(batch.n_steps_total, dtype=bool)
+    last[batch.offsets[1:] - 1] = True
+    return not np.any(np.asarray(batch.rewards)[~last] != 0)
 
 
 _PREFIX_BATCHES: "dict[int, tuple[object, TrialBatch]]" = {}

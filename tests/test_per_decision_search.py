@@ -157,3 +157,21 @@ def test_value_only_path_equals_the_estimator():
     v, ssq = per_decision_normalized_value(lw, data.batch.rewards[:, 0], data.batch.offsets, True)
     assert v == pytest.approx(float(full.value[0]), rel=1e-12)
     assert ssq == pytest.approx(full.sum_sq_weights, rel=1e-12)
+
+
+def test_terminal_rewards_of_equal_length_trials_need_no_per_decision_search():
+    """Per-decision normalised = eq. 2.2 when every trial has length T and earns only at
+    step T, so the search uses the cheaper eq. 2.2 there (and only there)."""
+    import numpy as np
+    from isreplay.data import TrialBatch
+    from isreplay.search import terminal_rewards_only
+
+    def batch(rewards, lengths):
+        n = int(sum(lengths))
+        offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        return TrialBatch(np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64),
+                          np.asarray(rewards, float).reshape(n, 1), offsets, 2, 1, ("r",))
+
+    assert terminal_rewards_only(batch([0, 0, 5, 0, 0, -1], [3, 3]))
+    assert not terminal_rewards_only(batch([0, 1, 5, 0, 0, -1], [3, 3]))  # a reward before the end
+    assert not terminal_rewards_only(batch([0, 5, 0, 0, 0, -1], [2, 4]))  # lengths differ
