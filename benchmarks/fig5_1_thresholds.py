@@ -27,6 +27,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _harness as H  # noqa: E402
+import fig5_common as C  # noqa: E402
 
 NOISES = tuple(round(0.1 * i, 1) for i in range(16))
 QUICK_NOISES = (0.0, 0.5, 1.0, 1.5)
@@ -56,7 +57,6 @@ def plot(rows: dict, path: Path) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     x = np.array(sorted(rows))
@@ -78,10 +78,7 @@ def plot(rows: dict, path: Path) -> Path:
         a.set_ylabel("expected profit per day")
         a.grid(alpha=0.3)
         a.legend(fontsize=7)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=110)
+    C.save_figure(fig, path)
     return path
 
 

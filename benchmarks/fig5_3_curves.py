@@ -103,7 +103,6 @@ def plot(results: list[dict], best: float, path: Path) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(11.0, 4.2))
@@ -127,10 +126,7 @@ def plot(results: list[dict], best: float, path: Path) -> Path:
     a2.set_ylim(max(a2.get_ylim()[0], best - 300), best + 60)
     fig.suptitle("fig 5.3: importance sampling (profit only at the close) vs SARSA (per-step net-worth reward), "
                  "noise 0.2", fontsize=10)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=110)
+    C.save_figure(fig, path)
     return path
 
 

@@ -72,7 +72,6 @@ def plot(runs: list, bounds: dict, path: Path) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(6.4, 4.4))
@@ -90,10 +89,7 @@ def plot(runs: list, bounds: dict, path: Path) -> Path:
     ax.set_title("fig 5.5: policies learned by isreplay learn (θ = 0.03, §5.2.3 stopping rule)", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=110)
+    C.save_figure(fig, path)
     return path
 
 

@@ -66,7 +66,6 @@ def plot(table: dict, bounds: dict, path: Path) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     classes = sorted({c for c, _ in table}, key=list(C.CLASSES).index)
@@ -87,10 +86,7 @@ def plot(table: dict, bounds: dict, path: Path) -> Path:
     for ax in axs[len(classes):]:
         ax.set_visible(False)
     fig.suptitle("fig 5.6: policies learned at noise 0.1 and 1.2, across the noise levels", fontsize=10)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=110)
+    C.save_figure(fig, path)
     return path
 
 

@@ -95,7 +95,6 @@ def plot(rows: list[dict], path: Path) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(6.0, 4.2))
@@ -110,10 +109,7 @@ def plot(rows: list[dict], path: Path) -> Path:
     ax.set_ylabel("average spread per step")
     ax.set_title("fig 5.8: max spread source s.t. profit >= c, noise 0.2", fontsize=9)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=110)
+    C.save_figure(fig, path)
     return path
 
 

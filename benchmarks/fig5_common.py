@@ -241,3 +241,13 @@ def run_record(r: Run) -> dict:
     d["job"] = asdict(r.job)
     d["policy_json"] = json.dumps(r.policy)
     return d
+
+
+def save_figure(fig, path: Path) -> None:
+    """Lay out ``fig`` and save it as a PNG at ``path`` (its folder made if needed)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    FigureCanvasAgg(fig)
+    fig.savefig(path, dpi=110)
