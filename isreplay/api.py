@@ -784,6 +784,8 @@ def learn_in_env(
     stall_window: int | None = None,
     search_tol: float | None = None,
     phase_trials: int | None = None,
+    explore_floor: float | None = None,
+    pessimism: float | None = None,
 ):
     """The live loop: optimise on the store, run one trial, append, repeat (``isreplay learn``).
 
@@ -804,7 +806,9 @@ def learn_in_env(
     ``stall_window``: see :func:`isreplay.learn.learn` (default
     :data:`isreplay.learn.STALL_WINDOW`; 0 disables neighbour trials). ``search_tol``:
     the greedy search's relative stopping tolerance (default
-    :data:`isreplay.search.SEARCH_FTOL`).
+    :data:`isreplay.search.SEARCH_FTOL`). ``explore_floor`` and ``pessimism``: one-source
+    greedy learning only, see :func:`isreplay.learn.learn` (``explore_floor``,
+    ``search_pessimism``); off by default.
     """
     from isreplay.learn import (JOINT_FLOOR, SEED_STRIDE, STALL_WINDOW, Phase, learn, learn_phased, reinforce,
                                 source_phase_trials, source_phases)
@@ -841,6 +845,14 @@ def learn_in_env(
         raise PolicyError("--learner reinforce maximises one source; it takes no constraints or weights")
     if learner == "reinforce" and search_tol is not None:
         raise PolicyError("--learner reinforce does no policy search; it takes no --search-tol")
+    given = [name for name, v in (("--explore-floor", explore_floor), ("--pessimism", pessimism)) if v]
+    if given and (learner != "is" or not chooser.simple or explore != "greedy"):
+        raise PolicyError(f"{' and '.join(given)} apply to one-source greedy learning (no --learner reinforce, "
+                          "--explore random, --constraint, --joint or --method)")
+    if explore_floor and not (0 < explore_floor < 0.5):
+        raise PolicyError(f"--explore-floor must lie in (0, 0.5), got {explore_floor}")
+    if pessimism is not None and not (np.isfinite(pessimism) and pessimism >= 0):
+        raise PolicyError(f"--pessimism must be a finite number ≥ 0, got {pessimism}")
     s = Store.create(store, info)  # every option is checked: only now is a store made
     _check_writable(s)
     source = chooser.source
@@ -852,7 +864,8 @@ def learn_in_env(
                        explore=explore, init=init_policy, random_policy=sampler, until_stable=until_stable,
                        progress=progress, floor=chooser.floor, flat_sources=chooser.driving_sources,
                        stall_window=STALL_WINDOW if stall_window is None else stall_window,
-                       search_tol=chooser.search_tol)
+                       search_tol=chooser.search_tol, explore_floor=explore_floor or None,
+                       search_pessimism=pessimism or 0.0)
     else:
         if phased:
             per = phase_trials or source_phase_trials(n_trials, len(info.sources))

@@ -689,6 +689,8 @@ def learn(
     floor: Annotated[Optional[float], typer.Option("--floor", min=0.0, max=0.5, help="Smallest probability search may use (default 1e-3; 0.02 for --joint and --method mixture, whose joint climb needs trials that stray from the per-source optima to see a compromise).")] = None,
     search_tol: SearchTolOpt = None,
     phase_trials: Annotated[Optional[int], typer.Option("--phase-trials", min=1, help="--joint or --method mixture: trials of each source's own phase (thesis §4.2 step 1: single-source learning of source 1, then of source 2, ... until the store holds N, 2N, ... trials; the joint climb from their α-mixture runs the rest). Default: 30 % of --trials each of two sources (60 % split among the sources), at least 10.")] = None,
+    explore_floor: Annotated[Optional[float], typer.Option("--explore-floor", min=0.0, max=0.5, help="One-source greedy learning: run the greedy policy mixed with the uniform one so that each of its probabilities is at least this (tables and controllers; ε-exploration); the search and --out keep --floor. Off by default.")] = None,
+    pessimism: Annotated[Optional[float], typer.Option("--pessimism", min=0.0, help="One-source greedy learning: search the estimate less C sigma sqrt(sum w~^2) (C times its standard error were the returns' spread the same everywhere; 1/ESS of the whole-history weights) instead of the estimate, so the policy run is one the data supports. Off (0) by default.")] = None,
     step_size: Annotated[float, typer.Option("--step-size", min=0.0, help="REINFORCE and SARSA: initial step size α₀.")] = 0.01,
     step_decay: Annotated[float, typer.Option("--step-decay", min=0.0, help="REINFORCE and SARSA: α_t = α₀ / (1 + decay·t).")] = 0.0,
     baseline: Annotated[Optional[float], typer.Option("--baseline", min=0.0, max=1.0, help="REINFORCE: decay of the moving-average return baseline (omit with --no-baseline).")] = 0.9,
@@ -712,7 +714,8 @@ def learn(
                  "--method/--joint/--weights": method or joint or weights, "--theta": theta is not None,
                  "--init": init, "--until-stable": until_stable, "--search-tol": search_tol is not None,
                  "--external-memory": external_memory, "--memory-states": memory_states, "--features": features,
-                 "--explore random": explore is not Explore.greedy}
+                 "--explore random": explore is not Explore.greedy, "--explore-floor": explore_floor,
+                 "--pessimism": pessimism}
         _learn_sarsa(env, store, trials, seed, out, step_size, step_decay, _parse_env_kwargs(env_kwargs), as_json,
                      [k for k, v in given.items() if v])
         return
@@ -736,6 +739,7 @@ def learn(
             floor=floor, constraints=constraint or (), method=m, weights=w, beta=b,
             reinforce_options={"step_size": step_size, "step_decay": step_decay, "baseline": None if no_baseline else baseline},
             stall_window=stall_window, search_tol=search_tol, phase_trials=phase_trials,
+            explore_floor=explore_floor, pessimism=pessimism,
         )
     d = result.to_dict(sources)
     if as_json:

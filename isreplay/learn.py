@@ -199,6 +199,21 @@ def final_choice(
     return best, best_value
 
 
+def soften(policy: Policy, eps: float) -> Policy:
+    """``policy`` with each of its distributions mixed with the uniform one so that every
+    entry is at least ``eps``: p' = (1 − kε)·p + ε for a distribution of k entries (no
+    change to one that already has every entry ≥ ε, nor to a class without
+    distributions, e.g. Boltzmann weights)."""
+    theta = np.array(policy.params, dtype=float)
+    changed = False
+    for a, b in policy.constraints().blocks:
+        k = b - a
+        if k > 1 and theta[a:b].min() < eps and k * eps < 1:
+            theta[a:b] = (1 - k * eps) * theta[a:b] + eps
+            changed = True
+    return policy.with_params(theta) if changed else policy
+
+
 def _neighbours(policy: Policy, floor: float) -> list[tuple[int, Policy]]:
     """(distributions moved, neighbour) for every neighbour, fewest moved first."""
     c = policy.constraints(floor)
@@ -441,6 +456,8 @@ def learn(
     search_tol: float = SEARCH_FTOL,
     final_pessimism: float | None = FINAL_PESSIMISM,
     per_decision: bool = PER_DECISION,
+    search_pessimism: float = 0.0,
+    explore_floor: float | None = None,
 ) -> LearnResult:
     """Run the importance-sampling learning loop until ``store`` holds ``n_trials`` trials.
 
@@ -474,6 +491,18 @@ def learn(
         choose on the per-decision normalised estimate (:data:`PER_DECISION`, the default)
         where :func:`isreplay.search.per_decision_applies`, else on eq. 2.2's; the
         estimates in :class:`Iteration` are then per-decision ones.
+      explore_floor: greedy single-source search only: the policy run is the greedy
+        choice :func:`soften`-ed so every probability of its distributions is at least
+        this (ε-exploration; Boltzmann weights are run as they are); the search and the
+        reported ``best`` keep ``floor``. The greedy choice is ``Iteration.greedy``.
+        Off by default: measured on the tiger (issue 13) it did not make 2-state
+        controllers learned in 100 trials reliably better than always listening
+        (ε = 0.02, seeds 0-4: exact −11.6, −11.7, −10.3, −3.6, −7.6).
+      search_pessimism: greedy single-source search only: maximise
+        R̂ − c·σ̂·√Σw̃² (:func:`isreplay.search.pessimistic_penalty`, the score
+        :func:`final_choice` uses) instead of R̂, so the policy run is one the data
+        supports. Off (0) by default: on the tiger, c = 0.5, 1, 2, 3 gave seeds 0-4
+        means −20.5, −14.5, −17.8, −18.4 against −18.1 without it.
       final_pessimism: what the result reports as ``best`` (``learn --out``), chosen on
         the final store with its last trial: with one source, :func:`final_choice` with
         this c (:data:`FINAL_PESSIMISM`; ``None``: the greedy optimum of the final store);
@@ -495,7 +524,7 @@ def learn(
                 warnings.simplefilter("ignore", ConvergenceWarning)
                 res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max,
                                       sampled_values=values, floor=floor, ftol=search_tol,
-                                      per_decision=per_decision)
+                                      per_decision=per_decision, pessimism=search_pessimism)
             return res, values
 
         result = LearnResult(n_trials=data.n_trials)
@@ -531,6 +560,10 @@ def learn(
                         options = untried_neighbours(inc.data, policy, floor)
                         if options:
                             greedy, policy, explored = policy, options[int(rng.integers(len(options)))], True
+                    if explore_floor and not explored:
+                        softened = soften(policy, explore_floor)
+                        if softened is not policy:
+                            greedy, policy = policy, softened
                 trial = run_trial(env, policy, rng, seed=_trial_seed(seed, k))
                 tid = _append(store, trial, policy, first, len(result.iterations))
                 pid = policy_id_for(policy.to_spec())

@@ -343,6 +343,25 @@ def per_decision_normalized_value(log_w: np.ndarray, rewards: np.ndarray, offset
     return value, ssq
 
 
+def pessimistic_penalty(log_weights: np.ndarray, offsets: np.ndarray, scale: float) -> tuple[float, np.ndarray]:
+    """(scale·√S, ``[N]`` its partials ∂/∂ log A_{i,t} at each trial's last step) with
+    S = Σ_i w̃_i² the sum of squared normalised whole-history weights (``log_weights``
+    ``[n]``, one per trial), 1/ESS: the penalty of a pessimistic search, the estimate less
+    a multiple of its standard error were the returns' spread the same everywhere
+    (:func:`isreplay.learn.pessimistic_score`). ∂S/∂ log w_i = 2 w̃_i (w̃_i − S); a trial of
+    no steps has no partial."""
+    coef = np.zeros(int(offsets[-1]))
+    if scale <= 0 or not len(log_weights) or not np.isfinite(log_weights.max()):
+        return 0.0, coef
+    wt = np.exp(log_weights - log_weights.max())
+    wt /= wt.sum()
+    s = float(wt @ wt)
+    d = scale / np.sqrt(s) * wt * (wt - s)
+    live = np.diff(offsets) > 0
+    coef[offsets[1:][live] - 1] = d[live]
+    return scale * float(np.sqrt(s)), coef
+
+
 def per_decision_value(policy: Policy, data: ReplayData, source: int) -> tuple[float, float]:
     """(per-decision normalised estimate of one source, Σ w̃² at its worst step); NaNs if
     degenerate (:class:`isreplay.per_decision.PerDecisionEstimator`)."""
@@ -485,6 +504,9 @@ class EstimateObjective:
     theta_max: float | None = None
     weights: np.ndarray | None = None  # optional weights over sources (weighted sum)
     per_decision: bool = False  # the per-decision normalised estimate (one source, no weights)
+    #: per-decision only: maximise R̂ − pessimism·σ̂·√Σw̃² (Σw̃² of the whole-history
+    #: weights, σ̂ the stored returns' standard deviation), see :func:`pessimistic_penalty`
+    pessimism: float = 0.0
 
     def __call__(self, theta: np.ndarray, need_grad: bool = True) -> tuple[float, np.ndarray | None]:
         try:
@@ -493,6 +515,8 @@ class EstimateObjective:
             return -math.inf, None
         if self.per_decision:
             return self._per_decision(pol, need_grad)
+        if self.pessimism > 0 and self.weights is None:
+            return self._pessimistic(pol, need_grad)
         if not need_grad:  # line-search points: the value alone, from the weight sums
             sums = MixtureEstimator(self.normalized).weight_sums(pol, self.data)
             if sums.degenerate or (self.theta_max is not None and sums.sum_sq_normalized() > self.theta_max):
@@ -519,10 +543,46 @@ class EstimateObjective:
         f, ssq = per_decision_normalized_value(log_w, rewards, batch.offsets, self.theta_max is not None)
         if not np.isfinite(f) or (self.theta_max is not None and ssq > self.theta_max):
             return -math.inf, None
+        pen = None
+        if self.pessimism > 0:
+            from isreplay.per_decision import final_log_weights
+
+            pen = pessimistic_penalty(final_log_weights(log_w, batch.offsets), batch.offsets,
+                                      self.pessimism * self._sigma())
+            f -= pen[0]
         if not need_grad:
             return f, None
         coef = per_decision_normalized_grad(log_w, rewards, batch.offsets)
+        if pen is not None:
+            coef = coef - pen[1]
         return f, prefix_weighted_grad(pol, self.data, coef)
+
+    def _pessimistic(self, pol: Policy, need_grad: bool) -> tuple[float, np.ndarray | None]:
+        """Eq. 2.2 or 2.1 of one source less :func:`pessimistic_penalty`."""
+        batch = self.data.batch
+        log_w = pol.log_likelihood(batch) - self.data.log_density
+        if not need_grad:
+            sums = MixtureEstimator(self.normalized).weight_sums(pol, self.data)
+            if sums.degenerate or (self.theta_max is not None and sums.sum_sq_normalized() > self.theta_max):
+                return -math.inf, None
+            values = sums.normalized() if self.normalized else sums.unnormalized()
+            f = float(values[self.source])
+        else:
+            vg = estimate_value_and_grad(pol, self.data, self.normalized)
+            f, g = float(vg.values[self.source]), vg.grads[self.source]
+            if self.theta_max is not None and vg.sum_sq > self.theta_max:
+                return -math.inf, None
+        if not np.isfinite(f):
+            return -math.inf, None
+        pen, coef = pessimistic_penalty(log_w, batch.offsets, self.pessimism * self._sigma())
+        f -= pen
+        if not need_grad:
+            return f, None
+        return f, g - prefix_weighted_grad(pol, self.data, coef)
+
+    def _sigma(self) -> float:
+        r = self.data.batch.returns[:, self.source]
+        return float(r.std()) if len(r) > 1 else 0.0
 
 
 def sampled_value(policy: Policy, data: ReplayData, source: int, normalized: bool = True,
@@ -560,6 +620,7 @@ def optimize_policy(
     max_iter: int = 100,
     ftol: float = SEARCH_FTOL,
     per_decision: bool = False,
+    pessimism: float = 0.0,
 ) -> SearchResult:
     """Greedy search (§2.6) of ``template``'s class on the estimate of one source.
 
@@ -581,7 +642,8 @@ def optimize_policy(
         estimator = PerDecisionEstimator(True)
     else:
         estimator = MixtureEstimator(normalized=normalized)
-    objective = EstimateObjective(data, template, source, normalized, theta_max, per_decision=per_decision)
+    objective = EstimateObjective(data, template, source, normalized, theta_max, per_decision=per_decision,
+                                  pessimism=pessimism)
     constraints = template.constraints(floor)
     start_label = "given policy"
     reuse = None
@@ -592,7 +654,14 @@ def optimize_policy(
         allowed = set(cands)
         vals = {j: v for j, v in sampled_values.items() if j in allowed and np.isfinite(v[0])}
         ok = {j: v for j, v in vals.items() if theta_max is None or v[1] <= theta_max}
-        if ok:
+        if ok and pessimism > 0:
+            r = data.batch.returns[:, source]
+            sig = pessimism * (float(r.std()) if len(r) > 1 else 0.0)
+            j = max(ok, key=lambda k: ok[k][0] - sig * math.sqrt(max(ok[k][1], 0.0)) if np.isfinite(ok[k][1])
+                    else -math.inf)
+            start = data.policies[j]
+            start_label = f"sampled policy {data.policy_ids[j] if data.policy_ids else j}"
+        elif ok:
             j = max(ok, key=lambda k: ok[k][0])
             start = data.policies[j]
             start_label = f"sampled policy {data.policy_ids[j] if data.policy_ids else j}"
