@@ -669,7 +669,7 @@ def learn(
     features: FeaturesOpt = None,
     maximize: MaximizeOpt = None,
     theta: ThetaOpt = None,
-    estimator: Annotated[EstimatorName, typer.Option("--estimator", help="normalized (eq. 2.2) or unnormalized (eq. 2.1). One-source greedy learning with normalized searches and chooses on the per-decision normalised form (each step's reward weighted by its own prefix; eq. 2.2 where some trial has only logged propensities); joint, mixture and bounded learning use eq. 2.2.")] = EstimatorName.normalized,
+    estimator: Annotated[EstimatorName, typer.Option("--estimator", help="normalized (eq. 2.2) or unnormalized (eq. 2.1). One-source greedy learning with normalized searches and chooses on the per-decision normalised form (each step's reward weighted by its own prefix; eq. 2.2 where some trial has only logged propensities, or while every trial earns only at its last step); joint, mixture and bounded learning use eq. 2.2.")] = EstimatorName.normalized,
     seed: Annotated[Optional[int], _seed_option("Seed; trial k uses the seed S·1000003 + k, so reruns continue reproducibly")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="Write the final policy here (JSON): chosen on the whole store after the last trial (one source: the largest estimate minus 0.5 sigma sqrt(sum w~^2) among the greedy optimum and the stored policies).")] = None,
     explore: Annotated[Explore, typer.Option("--explore", help="greedy: maximise the estimate; random: sample policies (thesis fig 2.4).")] = Explore.greedy,

@@ -156,7 +156,9 @@ FINAL_PESSIMISM = 0.5
 #: (:mod:`isreplay.per_decision`; each step's reward weighted by the importance ratio of
 #: its own prefix) instead of the whole-history one (eq. 2.2), where every trial's
 #: behaviour policy is known and the class has prefix likelihoods
-#: (:func:`isreplay.search.per_decision_applies`). The whole-history estimate credits an
+#: (:func:`isreplay.search.per_decision_applies`; decided on each store: while every trial
+#: earns only at its last step eq. 2.2 serves, :func:`isreplay.search.terminal_rewards_only`).
+#: The whole-history estimate credits an
 #: action with the return of every later step of the trials that match the whole history,
 #: so the greedy choice chases a few lucky trials (issue 13). Measured (issue 13, seeds
 #: exact): left-right ``learn --policy-class tabular --trials n --out`` ≥ 95 % of the
@@ -511,12 +513,18 @@ def learn(
     with learner_lock(store):
         data = store.load()
         inc = IncrementalReplay(data)
-        # trials appended here all have their policy's spec, so the store's start decides
-        per_decision = bool(per_decision and normalized and per_decision_applies(data, template))
-        sampled = SampledEstimates(source, normalized, per_decision=per_decision)
+        want_per_decision = bool(per_decision and normalized)
+        sampled = SampledEstimates(source, normalized, per_decision=False)
 
         def greedy_search(d: ReplayData):
-            """The greedy search on ``d`` from the best sampled start, and the sampled estimates."""
+            """The greedy search on ``d`` from the best sampled start, and the sampled estimates.
+            Per-decision where it applies to ``d`` (:func:`per_decision_applies`: once some
+            trial earns before its last step it applies to every later store, so the
+            estimate switches at most once, and the sampled estimates are rebuilt then)."""
+            nonlocal sampled
+            per_decision = want_per_decision and per_decision_applies(d, template)
+            if per_decision != sampled.per_decision:
+                sampled = SampledEstimates(source, normalized, per_decision=per_decision)
             cands = [j for j, p in enumerate(d.policies) if p is not None and type(p) is type(template)
                      and p.n_params == template.n_params]
             values = sampled.refresh(d, cands)

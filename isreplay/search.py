@@ -461,15 +461,19 @@ def per_decision_applies(data: ReplayData, template: Policy) -> bool:
 
 
 def terminal_rewards_only(batch: TrialBatch) -> bool:
-    """True when every trial has the same length and earns only at its last step: then
-    the per-decision normalised estimate is eq. 2.2 exactly (its only non-zero term is
-    the last step's, weighted by the whole history), so the cheaper eq. 2.2 serves
-    (e.g. the market worlds, whose profit is paid at the close)."""
-    lengths = batch.lengths
-    if batch.n_trials == 0 or np.any(lengths != lengths[0]):
+    """True when every trial earns only at its last step (or not at all). With trials of
+    one length the per-decision normalised estimate is then eq. 2.2 exactly (its only
+    non-zero term is the last step's, weighted by the whole history: the market worlds,
+    whose profit is paid at the close); with trials of several lengths (episodes that
+    end at a goal, e.g. FrozenLake) its numerator is still eq. 2.2's and only its
+    denominators differ (the prefix weights of the trials still running). Eq. 2.2 serves
+    both, the cheaper and, where lengths differ, the better one measured: FrozenLake-v1,
+    ``learn --trials 300`` (continuing the 100-trial store), seeds 0-2, exact success
+    0.537, 0.260, 0.436 on eq. 2.2 against 0.219, 0.181, 0.290 per decision (issue 13)."""
+    if batch.n_trials == 0:
         return False
     last = np.zeros(batch.n_steps_total, dtype=bool)
-    last[batch.offsets[1:] - 1] = True
+    last[batch.offsets[1:][batch.lengths > 0] - 1] = True
     return not np.any(np.asarray(batch.rewards)[~last] != 0)
 
 

@@ -159,9 +159,11 @@ def test_value_only_path_equals_the_estimator():
     assert ssq == pytest.approx(full.sum_sq_weights, rel=1e-12)
 
 
-def test_terminal_rewards_of_equal_length_trials_need_no_per_decision_search():
-    """Per-decision normalised = eq. 2.2 when every trial has length T and earns only at
-    step T, so the search uses the cheaper eq. 2.2 there (and only there)."""
+def test_terminal_rewards_need_no_per_decision_search():
+    """Every trial earning only at its last step: with one length per-decision normalised
+    = eq. 2.2 exactly; with several (episodes ending at a goal) the numerators agree and
+    eq. 2.2 learned better (FrozenLake, issue 13). The search uses eq. 2.2 there, and the
+    per-decision estimate once any trial earns before its end."""
     import numpy as np
     from isreplay.data import TrialBatch
     from isreplay.search import terminal_rewards_only
@@ -174,4 +176,33 @@ def test_terminal_rewards_of_equal_length_trials_need_no_per_decision_search():
 
     assert terminal_rewards_only(batch([0, 0, 5, 0, 0, -1], [3, 3]))
     assert not terminal_rewards_only(batch([0, 1, 5, 0, 0, -1], [3, 3]))  # a reward before the end
-    assert not terminal_rewards_only(batch([0, 5, 0, 0, 0, -1], [2, 4]))  # lengths differ
+    assert terminal_rewards_only(batch([0, 5, 0, 0, 0, -1], [2, 4]))  # lengths differ, rewards at the ends
+    assert not terminal_rewards_only(batch([5, 0, 0, 0, 0, -1], [2, 4]))
+    assert terminal_rewards_only(batch([0, 0, 0, 1], [0, 2, 2]))  # a trial of no steps
+    assert not terminal_rewards_only(batch([], []))
+
+
+def test_learn_switches_to_the_per_decision_search_once_a_trial_earns_mid_way(tmp_path, monkeypatch):
+    """The estimate is chosen on each store: eq. 2.2 while every trial earns only at its
+    end, per-decision from the first store with a reward before a trial's end on."""
+    import isreplay.learn as L
+    from isreplay.api import store_info_for_env
+    from isreplay.store import Store
+
+    seen = []
+    real = L.optimize_policy
+
+    def spy(d, template, **kw):
+        seen.append((d.n_trials, kw["per_decision"]))
+        return real(d, template, **kw)
+
+    monkeypatch.setattr(L, "optimize_policy", spy)
+    env = make_env("FrozenLake-v1")
+    store = Store.create(tmp_path / "s", store_info_for_env(env, "FrozenLake-v1", None, None))
+    learn(env, store, TabularPolicy.uniform(16, 4), 6, seed=0)
+    assert seen and not any(pd for _, pd in seen)  # FrozenLake pays only on arrival
+    env = make_env(TIGER)
+    store = Store.create(tmp_path / "t", store_info_for_env(env, TIGER, None, None))
+    seen.clear()
+    learn(env, store, TabularPolicy.uniform(3, 3), 4, seed=0)
+    assert seen and all(pd for _, pd in seen)  # listening costs 1 at every step
