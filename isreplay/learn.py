@@ -185,14 +185,16 @@ def final_choice(
     sampled_values: dict[int, tuple[float, float]], source: int, c: float = FINAL_PESSIMISM,
 ) -> tuple[Policy, float]:
     """The policy ``learn`` reports (``--out``): the greedy optimum of the final store or
-    a stored policy of ``template``'s class among ``sampled_values`` (index → (R̂, Σw̃²)),
+    a stored policy of ``template``'s class among ``sampled_values`` (index → (R̂, Σw̃²),
+    or key → (policy, R̂, Σw̃²) for policies that are not stored),
     whichever scores the largest :func:`pessimistic_score`; returns it and its estimate R̂."""
     r = data.batch.returns[:, source]
     sigma = float(r.std()) if len(r) > 1 else 0.0
     best, best_value = greedy, greedy_value
     best_score = pessimistic_score(greedy_value, greedy_sum_sq, sigma, c)
-    for j, (v, ssq) in sorted(sampled_values.items()):
-        p = data.policies[j]
+    for j, entry in sorted(sampled_values.items(), key=lambda kv: kv[0]):
+        # (R̂, Σw̃²) of stored policy j, or (policy, R̂, Σw̃²) of a policy not stored
+        p, (v, ssq) = (data.policies[j], entry) if len(entry) == 2 else (entry[0], entry[1:])
         if p is None or type(p) is not type(template) or p.n_params != template.n_params:
             continue
         score = pessimistic_score(v, ssq, sigma, c)
@@ -597,6 +599,16 @@ def learn(
                 return result
             res, values = greedy_search(d)
             s = res.estimate.sources[d.batch.sources[source]]
+            if explore_floor:
+                # the stored policies were run softened: the candidates are instead the
+                # greedy choices behind the most recent of them, so --out keeps ``floor``
+                values, seen = {}, set()
+                for it in reversed(result.iterations):
+                    if it.greedy is not None and it.policy_id not in seen and len(values) < CANDIDATES:
+                        seen.add(it.policy_id)
+                        values[len(values)] = it.greedy
+                values = {j: (p, *sampled_value(p, d, source, normalized, sampled.per_decision))
+                          for j, p in values.items()}
             if final_pessimism is None:
                 result.best, result.best_estimate = res.policy, s.value
             else:

@@ -102,7 +102,17 @@ def test_soften_mixes_each_distribution_with_the_uniform_one():
     assert soften(b, 0.1) is b
 
 
-def test_learn_runs_the_softened_greedy_policy(tmp_path):
+def test_learn_runs_the_softened_greedy_policy(tmp_path, monkeypatch):
+    import isreplay.learn as L
+
+    offered = []
+    real = L.final_choice
+
+    def spy(data, template, greedy, v, ssq, sampled_values, source, c=L.FINAL_PESSIMISM):
+        offered.extend(sampled_values.values())
+        return real(data, template, greedy, v, ssq, sampled_values, source, c)
+
+    monkeypatch.setattr(L, "final_choice", spy)
     env = make_env("isreplay/Tiger-v0")
     store = Store.create(tmp_path / "s", store_info_for_env(env, "isreplay/Tiger-v0", None, None))
     template = FSCPolicy.uniform(3, 3, 2)
@@ -115,6 +125,9 @@ def test_learn_runs_the_softened_greedy_policy(tmp_path):
         np.testing.assert_allclose(it.policy.params, soften(it.greedy, 0.04).params)
     data = store.load()
     assert all(data.policies[j].params.min() >= 0.04 - 1e-12 for j in data.policy_index[1:])
+    # --out keeps the search's floor: it is a greedy choice, not one of the softened policies run
+    assert res.best.params.min() == pytest.approx(1e-3)
+    assert offered and all(len(e) == 3 and e[0].params.min() < 0.04 for e in offered)
 
 
 def _cli(capsys, args):
