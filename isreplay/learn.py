@@ -499,14 +499,21 @@ def learn(
         choice :func:`soften`-ed so every probability of its distributions is at least
         this (ε-exploration; Boltzmann weights are run as they are); the search and the
         reported ``best`` keep ``floor``. The greedy choice is ``Iteration.greedy``.
-        Off by default: measured on the tiger (issue 13) it did not make 2-state
-        controllers learned in 100 trials reliably better than always listening
-        (ε = 0.02, seeds 0-4: exact −11.6, −11.7, −10.3, −3.6, −7.6).
+        The reported ``best`` is chosen among the greedy choices behind the policies
+        run (not the softened policies themselves) and the final greedy optimum. Off by
+        default: measured on the tiger (issue 13, ``benchmarks/tiger_options.py``) it did
+        not make 2-state controllers learned in 100 trials reliably better than always
+        listening (ε = 0.02, seeds 0-4: exact −11.7, −11.7, −10.3, −3.6, −7.6; ε = 0.01
+        and 0.05: means −21.9 and −17.5, against −18.1 without it); on the market table
+        (issue 16, seed 0, before ``best`` left out the softened policies) ε = 0.02 and
+        0.05 lost 35-65 a day against the default's −54.5 (0.2) and −51.7 (1.0).
       search_pessimism: greedy single-source search only: maximise
         R̂ − c·σ̂·√Σw̃² (:func:`isreplay.search.pessimistic_penalty`, the score
         :func:`final_choice` uses) instead of R̂, so the policy run is one the data
-        supports. Off (0) by default: on the tiger, c = 0.5, 1, 2, 3 gave seeds 0-4
-        means −20.5, −14.5, −17.8, −18.4 against −18.1 without it.
+        supports. Off (0) by default: on the tiger, c = 0.5, 1, 2 gave seeds 0-4
+        means −20.5, −14.5, −17.8 against −18.1 without it; on the market table (issue
+        16, seed 0) it moved the gap to the best threshold from 20.6 to 9.3-26.4 at
+        noise 0.2 and from 22.8 to 2.9-131 at 1.0 (θ 0.03, 0.1 or none), with no setting good at both.
       final_pessimism: what the result reports as ``best`` (``learn --out``), chosen on
         the final store with its last trial: with one source, :func:`final_choice` with
         this c (:data:`FINAL_PESSIMISM`; ``None``: the greedy optimum of the final store);
