@@ -174,7 +174,7 @@ def componentwise_interval(
     from scipy.special import ndtri
 
     from isreplay.intervals import (
-        DEFAULT_BOOTSTRAP, DEFAULT_RESAMPLES, _BLOCK_ELEMENTS, Interval, IntervalInputs, bca_interval, check_level,
+        BOOTSTRAP_BLOCK_ELEMENTS, DEFAULT_BOOTSTRAP, DEFAULT_RESAMPLES, Interval, IntervalInputs, bca_interval, check_level,
         check_return_range, jackknife_estimates, m_out_of_n, pareto_khat, percentile_interval, reliability_notes,
         resample_counts, studentized_interval,
     )
@@ -212,7 +212,7 @@ def componentwise_interval(
     else:
         rng = np.random.default_rng(seed)
         m = m_out_of_n(inputs.n) if method == "m-out-of-n" else None
-        block = max(1, _BLOCK_ELEMENTS // max(inputs.n * max(inputs.log_lik.shape[1], 1), 1))
+        block = max(1, BOOTSTRAP_BLOCK_ELEMENTS // max(inputs.n * max(inputs.log_lik.shape[1], 1), 1))
         parts = []
         for start in range(0, n_resamples, block):
             counts = resample_counts(inputs.n, min(block, n_resamples - start), rng, m)

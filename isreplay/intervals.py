@@ -58,7 +58,7 @@ KHAT_LIMIT = 0.7
 #: the largest [trials, distinct behaviour policies] likelihood matrix an interval may hold
 MAX_LIKELIHOOD_ELEMENTS = 50_000_000
 #: elements of one block of [resamples, trials] arrays
-_BLOCK_ELEMENTS = 4_000_000
+BOOTSTRAP_BLOCK_ELEMENTS = 4_000_000
 
 
 # --------------------------------------------------------------------------- resampling
@@ -482,7 +482,7 @@ def bootstrap_stats(
     """:func:`weighted_estimates` on ``n_resamples`` resamples of ``m`` trials (default:
     all n), in blocks of resamples."""
     n = inputs.n
-    block = max(1, _BLOCK_ELEMENTS // max(n * max(inputs.log_lik.shape[1], 1), 1))
+    block = max(1, BOOTSTRAP_BLOCK_ELEMENTS // max(n * max(inputs.log_lik.shape[1], 1), 1))
     parts = []
     for start in range(0, n_resamples, block):
         counts = resample_counts(n, min(block, n_resamples - start), rng, m)
