@@ -519,15 +519,13 @@ class EstimateObjective:
             return -math.inf, None
         if self.per_decision:
             return self._per_decision(pol, need_grad)
-        if self.pessimism > 0 and self.weights is None:
-            return self._pessimistic(pol, need_grad)
         if not need_grad:  # line-search points: the value alone, from the weight sums
             sums = MixtureEstimator(self.normalized).weight_sums(pol, self.data)
             if sums.degenerate or (self.theta_max is not None and sums.sum_sq_normalized() > self.theta_max):
                 return -math.inf, None
             values = sums.normalized() if self.normalized else sums.unnormalized()
             f = float(self.weights @ values) if self.weights is not None else float(values[self.source])
-            return (f if np.isfinite(f) else -math.inf), None
+            return (self._less_penalty(pol, f, None) if np.isfinite(f) else (-math.inf, None))
         vg = estimate_value_and_grad(pol, self.data, self.normalized)
         if self.weights is not None:
             f, g = float(self.weights @ vg.values), self.weights @ vg.grads
@@ -535,7 +533,17 @@ class EstimateObjective:
             f, g = float(vg.values[self.source]), vg.grads[self.source]
         if not np.isfinite(f) or (self.theta_max is not None and vg.sum_sq > self.theta_max):
             return -math.inf, None
-        return f, g
+        return self._less_penalty(pol, f, g)
+
+    def _less_penalty(self, pol: Policy, f: float, g: np.ndarray | None) -> tuple[float, np.ndarray | None]:
+        """Eq. 2.2 or 2.1 of one source (value ``f``, gradient ``g`` or None) less
+        :func:`pessimistic_penalty` when ``pessimism`` is set."""
+        if not (self.pessimism > 0 and self.weights is None):
+            return f, g
+        batch = self.data.batch
+        log_w = pol.log_likelihood(batch) - self.data.log_density
+        pen, coef = pessimistic_penalty(log_w, batch.offsets, self.pessimism * self._sigma())
+        return f - pen, (None if g is None else g - prefix_weighted_grad(pol, self.data, coef))
 
     def _per_decision(self, pol: Policy, need_grad: bool) -> tuple[float, np.ndarray | None]:
         from isreplay.per_decision import prefix_log_density
@@ -560,29 +568,6 @@ class EstimateObjective:
         if pen is not None:
             coef = coef - pen[1]
         return f, prefix_weighted_grad(pol, self.data, coef)
-
-    def _pessimistic(self, pol: Policy, need_grad: bool) -> tuple[float, np.ndarray | None]:
-        """Eq. 2.2 or 2.1 of one source less :func:`pessimistic_penalty`."""
-        batch = self.data.batch
-        log_w = pol.log_likelihood(batch) - self.data.log_density
-        if not need_grad:
-            sums = MixtureEstimator(self.normalized).weight_sums(pol, self.data)
-            if sums.degenerate or (self.theta_max is not None and sums.sum_sq_normalized() > self.theta_max):
-                return -math.inf, None
-            values = sums.normalized() if self.normalized else sums.unnormalized()
-            f = float(values[self.source])
-        else:
-            vg = estimate_value_and_grad(pol, self.data, self.normalized)
-            f, g = float(vg.values[self.source]), vg.grads[self.source]
-            if self.theta_max is not None and vg.sum_sq > self.theta_max:
-                return -math.inf, None
-        if not np.isfinite(f):
-            return -math.inf, None
-        pen, coef = pessimistic_penalty(log_w, batch.offsets, self.pessimism * self._sigma())
-        f -= pen
-        if not need_grad:
-            return f, None
-        return f, g - prefix_weighted_grad(pol, self.data, coef)
 
     def _sigma(self) -> float:
         r = self.data.batch.returns[:, self.source]
