@@ -35,7 +35,7 @@ import numpy as np
 from gymnasium import spaces
 
 from isreplay.errors import WorldError
-from isreplay.worlds.model import check_horizon
+from isreplay.worlds.model import check_horizon, check_step
 
 # events of one step
 TRUE_UP, TRUE_DOWN, UNINFORMED_BUY, UNINFORMED_SELL, INFORMED = 0, 1, 2, 3, 4
@@ -325,13 +325,7 @@ class _MarketBase(gymnasium.Env):
         return self._observe(), self._info()
 
     def step(self, action):
-        if self._state is None:
-            raise gymnasium.error.ResetNeeded("Cannot call `step()` before `reset()`")
-        if self._t >= self._horizon:
-            raise gymnasium.error.ResetNeeded(f"The episode ended after {self._horizon} steps; call `reset()` before `step()`")
-        fast = isinstance(action, (int, np.integer)) and not isinstance(action, bool)
-        if not (0 <= action < 3 if fast else self.action_space.contains(action)):
-            raise gymnasium.error.InvalidAction(f"Expect an action in {self.action_space}, actually: {action!r}")
+        check_step(self, self._state is not None, self._t, self._horizon, 3, action)
         s = self._state
         requote = spread_requote if self._spread else basic_requote
         s["bid"], s["ask"], s["imbalance"] = requote(s["bid"], s["ask"], s["imbalance"], np.array([int(action)]))

@@ -15,7 +15,7 @@ import numpy as np
 from gymnasium import spaces
 
 from isreplay.errors import WorldError
-from isreplay.worlds.model import FiniteModel
+from isreplay.worlds.model import FiniteModel, check_action
 
 
 def _check_k(k: Any) -> int:
@@ -117,9 +117,7 @@ class ExternalMemory(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
         return self.encode_observation(obs, 0), {**info, "memory": 0}
 
     def step(self, action):
-        fast = isinstance(action, (int, np.integer)) and not isinstance(action, bool)
-        if not (0 <= action < self.action_space.n if fast else self.action_space.contains(action)):
-            raise gymnasium.error.InvalidAction(f"Expect an action in {self.action_space}, actually: {action!r}")
+        check_action(self.action_space, self.action_space.n, action)
         a, w = self.decode_action(action)
         obs, reward, terminated, truncated, info = self.env.step(a)
         self._memory = w

@@ -186,6 +186,24 @@ def check_horizon(horizon: Any) -> int:
     return int(horizon)
 
 
+def check_action(space: spaces.Space, n: int, action: Any) -> None:
+    """Gymnasium's ``InvalidAction`` unless ``action`` is in ``space`` (``Discrete(n)``;
+    plain integers are checked against ``n`` without the space's slower test)."""
+    fast = isinstance(action, (int, np.integer)) and not isinstance(action, bool)
+    if not (0 <= action < n if fast else space.contains(action)):
+        raise gymnasium.error.InvalidAction(f"Expect an action in {space}, actually: {action!r}")
+
+
+def check_step(env: gymnasium.Env, started: bool, t: int, horizon: int, n_actions: int, action: Any) -> None:
+    """The checks every isreplay world makes before a step: ``reset()`` came first, the
+    episode has not run its ``horizon`` steps, and ``action`` is valid (:func:`check_action`)."""
+    if not started:
+        raise gymnasium.error.ResetNeeded("Cannot call `step()` before `reset()`")
+    if t >= horizon:
+        raise gymnasium.error.ResetNeeded(f"The episode ended after {horizon} steps; call `reset()` before `step()`")
+    check_action(env.action_space, n_actions, action)
+
+
 class FiniteWorldEnv(gymnasium.Env):
     """A Gymnasium environment that runs a :class:`FiniteModel`.
 
@@ -272,15 +290,7 @@ class FiniteWorldEnv(gymnasium.Env):
         return self._observe(), self._info()
 
     def step(self, action):
-        if self._state is None:
-            raise gymnasium.error.ResetNeeded("Cannot call `step()` before `reset()`")
-        if self._t >= self._model.horizon:
-            raise gymnasium.error.ResetNeeded(
-                f"The episode ended after {self._model.horizon} steps; call `reset()` before `step()`"
-            )
-        fast = isinstance(action, (int, np.integer)) and not isinstance(action, bool)
-        if not (0 <= action < self._model.n_actions if fast else self.action_space.contains(action)):
-            raise gymnasium.error.InvalidAction(f"Expect an action in {self.action_space}, actually: {action!r}")
+        check_step(self, self._state is not None, self._t, self._model.horizon, self._model.n_actions, action)
         s, a = self._state, int(action)
         s_next = self._sure_next[s][a]
         if s_next < 0:

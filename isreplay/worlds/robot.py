@@ -15,7 +15,7 @@ import numpy as np
 from gymnasium import spaces
 
 from isreplay.errors import WorldError
-from isreplay.worlds.model import check_horizon
+from isreplay.worlds.model import check_horizon, check_step
 
 LEFT, RIGHT, DOWN = 0, 1, 2
 ACTION_NAMES = ("left", "right", "down")
@@ -216,13 +216,7 @@ class RobotCollisionEnv(gymnasium.Env):
         return self._position[0].copy(), self._info()
 
     def step(self, action):
-        if self._position is None:
-            raise gymnasium.error.ResetNeeded("Cannot call `step()` before `reset()`")
-        if self._t >= self._horizon:
-            raise gymnasium.error.ResetNeeded(f"The episode ended after {self._horizon} steps; call `reset()` before `step()`")
-        fast = isinstance(action, (int, np.integer)) and not isinstance(action, bool)
-        if not (0 <= action < 3 if fast else self.action_space.contains(action)):
-            raise gymnasium.error.InvalidAction(f"Expect an action in {self.action_space}, actually: {action!r}")
+        check_step(self, self._position is not None, self._t, self._horizon, 3, action)
         u = np.array([self.np_random.random()])
         self._position, self._stopped, reward = robot_step(
             self._position, self._stopped, np.array([int(action)]), u, self._end, RADIUS, self.count_arrival
