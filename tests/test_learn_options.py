@@ -9,6 +9,7 @@ import json
 import numpy as np
 import pytest
 
+from isreplay.api import store_info_for_env
 from isreplay.cli import main
 from isreplay.estimators import MixtureEstimator
 from isreplay.learn import learn, soften
@@ -19,11 +20,16 @@ from isreplay.store import Store
 from isreplay.worlds import make_env
 from tests.test_per_decision_search import _fsc, _ragged_data, _tab
 
-from isreplay.api import store_info_for_env
-
 
 def _sigma(data) -> float:
     return float(data.batch.returns[:, 0].std())
+
+
+def _sum_sq(log_w: np.ndarray) -> float:
+    """Σ w̃² of the normalised weights exp(log_w) / Σ exp(log_w)."""
+    w = np.exp(log_w - log_w.max())
+    w /= w.sum()
+    return float(w @ w)
 
 
 def test_penalty_is_scale_over_root_ess_of_the_whole_history_weights():
@@ -55,9 +61,7 @@ def test_pessimistic_objective_value_and_gradient(make, per_decision):
     else:
         value = MixtureEstimator(True).estimate(target, data).sources["reward"].value
         lw = target.log_likelihood(data.batch) - data.log_density
-    wt = np.exp(lw - lw.max())
-    wt /= wt.sum()
-    assert f == pytest.approx(value - c * _sigma(data) * np.sqrt(wt @ wt), rel=1e-10)
+    assert f == pytest.approx(value - c * _sigma(data) * np.sqrt(_sum_sq(lw)), rel=1e-10)
     assert obj(target.params, False)[0] == pytest.approx(f, rel=1e-12)
     d = project_directions(rng.normal(size=target.n_params), np.zeros(target.n_params, bool), target.constraints(1e-3))
     eps = 1e-6
@@ -77,14 +81,10 @@ def test_pessimistic_search_trades_estimate_for_support():
     s_pess = pess.estimate.sources["reward"]
     assert s_pess.value <= s_plain.value + 1e-9
     lw = final_log_weights(pess.policy.prefix_log_likelihood(data.batch) - prefix_log_density(data), data.batch.offsets)
-    wt = np.exp(lw - lw.max())
-    wt /= wt.sum()
-    assert pess.objective == pytest.approx(s_pess.value - 2.0 * _sigma(data) * np.sqrt(wt @ wt), rel=1e-9)
+    assert pess.objective == pytest.approx(s_pess.value - 2.0 * _sigma(data) * np.sqrt(_sum_sq(lw)), rel=1e-9)
     lw0 = final_log_weights(plain.policy.prefix_log_likelihood(data.batch) - prefix_log_density(data),
                             data.batch.offsets)
-    w0 = np.exp(lw0 - lw0.max())
-    w0 /= w0.sum()
-    assert wt @ wt < w0 @ w0
+    assert _sum_sq(lw) < _sum_sq(lw0)
 
 
 def test_soften_mixes_each_distribution_with_the_uniform_one():
