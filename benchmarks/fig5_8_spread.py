@@ -50,6 +50,7 @@ class Job:
     trials: int
     eval_trials: int = 10_000
     theta: float | None = C.THETA
+    constraint_pessimism: float | None = None
 
 
 def run_job(job: Job) -> dict:
@@ -61,7 +62,8 @@ def run_job(job: Job) -> dict:
     with tempfile.TemporaryDirectory(prefix="isreplay-fig58-", dir=C.scratch_dir()) as tmp:
         result, _ = learn_in_env(C.SPREAD, Path(tmp) / "store", "tabular", job.trials, maximize="spread",
                                  constraints=[f"profit>={job.c:g}"], theta=job.theta, seed=job.seed,
-                                 until_stable=C.STABLE_WINDOW, env_kwargs={"noise": NOISE})
+                                 until_stable=C.STABLE_WINDOW, env_kwargs={"noise": NOISE},
+                                 constraint_pessimism=job.constraint_pessimism)
     learn_seconds = time.perf_counter() - t0
     env = make_env(C.SPREAD, {"noise": NOISE})
     r = env.unwrapped.controller_returns(result.best.controller(), job.eval_trials,
@@ -120,6 +122,8 @@ def main(argv=None) -> int:
     p.add_argument("--trials", type=int, default=1500)
     p.add_argument("--eval-trials", type=int, default=10_000)
     p.add_argument("--near", type=float, default=NEAR)
+    p.add_argument("--constraint-pessimism", type=float, default=None, metavar="C",
+                   help="learn --constraint-pessimism C: a bound is met only by R̂ − C·σ̂·√Σw̃²")
     p.add_argument("--quick", action="store_true", help="constraints -10, 0, 10; 200 trials; 2,000 judging trials")
     p.add_argument("--workers", type=int, default=C.MAX_WORKERS)
     p.add_argument("--out", type=Path, default=H.DEFAULT_OUT)
@@ -128,7 +132,8 @@ def main(argv=None) -> int:
     if args.quick:
         args.constraints, args.trials, args.eval_trials = [-10.0, 0.0, 10.0], 200, 2000
     t0 = time.perf_counter()
-    jobs = [Job(c, s, args.trials, args.eval_trials) for c in args.constraints for s in args.seeds]
+    jobs = [Job(c, s, args.trials, args.eval_trials, constraint_pessimism=args.constraint_pessimism)
+            for c in args.constraints for s in args.seeds]
 
     def note(r: dict) -> None:
         print(f"  c={r['job']['c']:+g} seed {r['job']['seed']}: profit {r['profit']:.2f}, spread {r['spread']:.3f} "

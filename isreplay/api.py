@@ -487,6 +487,7 @@ def optimize_store(
     return_range: Sequence[float] | None = None,
     seed: int | None = 0,
     plan=None,
+    constraint_pessimism: float | None = None,
 ):
     """Search on the estimate from every trial in ``store``; ``plan`` (:func:`plan_for_store`)
     may stream the store or run on Dask, for one-source search (:func:`isreplay.engine.optimize_on`).
@@ -512,7 +513,8 @@ def optimize_store(
     template, _ = policy_template(policy_class, s.info, memory_states, features)
     choose = PolicyChooser(s.info, template, maximize=maximize, theta=theta, normalized=normalized,
                           floor=DEFAULT_FLOOR if floor is None else floor, constraints=constraints,
-                          method=method, weights=weights, beta=beta, search_tol=search_tol)
+                          method=method, weights=weights, beta=beta, search_tol=search_tol,
+                          constraint_pessimism=constraint_pessimism)
     if on_engine:
         from isreplay.engine import open_engine, optimize_on
 
@@ -613,7 +615,7 @@ class PolicyChooser:
 
     def __init__(self, info: StoreInfo, template: Policy, *, maximize=None, theta=None, normalized=True,
                  floor=None, constraints=(), method=None, weights=None, beta=None, search_tol=None,
-                 sampler=None, seed=None):
+                 sampler=None, seed=None, constraint_pessimism=None):
         from isreplay.multi import Bound
         from isreplay.policies import DEFAULT_FLOOR
         from isreplay.search import SEARCH_FTOL
@@ -646,6 +648,14 @@ class PolicyChooser:
         if search_tol is not None and not self.simple:
             raise PolicyError("--search-tol applies to one-source search (no --constraint, --method or --weights)")
         self.sampler, self.seed = sampler, seed
+        if constraint_pessimism is not None and not (np.isfinite(constraint_pessimism) and constraint_pessimism >= 0):
+            raise PolicyError(f"--constraint-pessimism must be a finite number ≥ 0, got {constraint_pessimism}")
+        if constraint_pessimism and not self.bounds:
+            raise PolicyError("--constraint-pessimism applies to bounded search: give a --constraint")
+        if constraint_pessimism and method not in ("single", "sum"):
+            raise PolicyError(f"--constraint-pessimism applies to bounded single-source or weighted-sum search "
+                              f"(not --method {method})")
+        self.constraint_pessimism = float(constraint_pessimism or 0.0)
         self.explore_below: int | None = None
         self._labels: dict[int, str | None] = {}
 
@@ -669,7 +679,7 @@ class PolicyChooser:
                                    theta_max=self.theta, floor=self.floor, ftol=self.search_tol)
         return choose_policy(data, self.template, method=self.method, maximize=self.source, weights=self.weights,
                              beta=self.beta, bounds=self.bounds, normalized=self.normalized, theta_max=self.theta,
-                             floor=self.floor)
+                             floor=self.floor, constraint_pessimism=self.constraint_pessimism)
 
     @property
     def explores(self) -> bool:
@@ -703,7 +713,8 @@ class PolicyChooser:
         candidates = set(self.driving_sources) | {self.sources.index(b.source) for b in self.bounds}
         if not any(flat[k] for k in candidates):
             return None
-        pushing = feasibility_phase(data, self.template, self.bounds, self.normalized, self.theta)
+        pushing = feasibility_phase(data, self.template, self.bounds, self.normalized, self.theta,
+                                    self.constraint_pessimism)
         if not all(flat[k] for k in self._driver(pushing)):
             return None
         self._labels[n] = None if pushing is None else f"push {self.bounds[pushing].source}"
@@ -786,6 +797,7 @@ def learn_in_env(
     phase_trials: int | None = None,
     explore_floor: float | None = None,
     pessimism: float | None = None,
+    constraint_pessimism: float | None = None,
 ):
     """The live loop: optimise on the store, run one trial, append, repeat (``isreplay learn``).
 
@@ -822,7 +834,8 @@ def learn_in_env(
     template, sampler = policy_template(policy_class, info, memory_states, features)  # checked before any store is made
     chooser = PolicyChooser(info, template, maximize=maximize, theta=theta, normalized=normalized, floor=floor,
                            constraints=constraints, method=method, weights=weights, beta=beta,
-                           search_tol=search_tol, sampler=sampler, seed=seed)
+                           search_tol=search_tol, sampler=sampler, seed=seed,
+                           constraint_pessimism=constraint_pessimism)
     phased = learner == "is" and chooser.method in ("joint", "mixture") and len(info.sources) > 1
     if phased and floor is None:
         floor = chooser.floor = JOINT_FLOOR
@@ -875,7 +888,8 @@ def learn_in_env(
                 if chooser.bounds:
                     phases[ph.source] = Phase(ph.name, ph.end, choose=PolicyChooser(
                         info, template, maximize=ph.name, theta=theta, normalized=normalized, floor=floor,
-                        constraints=constraints, sampler=sampler, seed=seed), flat_sources=())
+                        constraints=constraints, sampler=sampler, seed=seed,
+                        constraint_pessimism=constraint_pessimism), flat_sources=())
         else:
             phases = [Phase("bounded" if chooser.method == "single" else chooser.method, choose=chooser,
                             flat_sources=() if chooser.explores else tuple(chooser.driving_sources))]

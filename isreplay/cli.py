@@ -533,6 +533,10 @@ ConstraintOpt = Annotated[
     Optional[list[str]],
     typer.Option("--constraint", help="Bound on a source's estimate, 'SOURCE>=VALUE' or 'SOURCE<=VALUE' (repeatable, in priority order; thesis §4.3)."),
 ]
+ConstraintPessimismOpt = Annotated[
+    Optional[float],
+    typer.Option("--constraint-pessimism", min=0.0, metavar="C", help="With --constraint: a bound counts as met only by the estimate less C sigma sqrt(sum w~^2) (plus, for <=), sigma the spread of that source's stored returns: C standard errors of margin against the optimistic pick of a search that maximises another source. Off (0) by default."),
+]
 MethodOpt = Annotated[
     Optional[Method],
     typer.Option("--method", help="single source, joint maximisation (fig 4.1), weighted sum, or mixture of individual optima (fig 4.3)."),
@@ -619,6 +623,7 @@ def optimize(
     beta: BetaOpt = None,
     floor: FloorOpt = None,
     search_tol: SearchTolOpt = None,
+    constraint_pessimism: ConstraintPessimismOpt = None,
     confidence: Annotated[Optional[float], typer.Option(
         "--confidence", callback=_check_level, metavar="LEVEL",
         help="The safety test: split the trials (40% choose, 60% held out), choose on one part, and accept the "
@@ -643,7 +648,8 @@ def optimize(
                             theta=theta, normalized=estimator is EstimatorName.normalized, out=out, floor=floor,
                             constraints=constraint or (), method=m, weights=w, beta=b, search_tol=search_tol,
                             confidence=confidence, ci_method="hcope" if safety_method is None else safety_method.value,
-                            return_range=_return_range(return_range), plan=plan)
+                            return_range=_return_range(return_range), plan=plan,
+                            constraint_pessimism=constraint_pessimism)
     d = _with_plan(result.to_dict(), plan)
     d["out"] = str(out) if confidence is None or d["solution"] is not None else None
     if confidence is not None:
@@ -691,6 +697,7 @@ def learn(
     phase_trials: Annotated[Optional[int], typer.Option("--phase-trials", min=1, help="--joint or --method mixture: trials of each source's own phase (thesis §4.2 step 1: single-source learning of source 1, then of source 2, ... until the store holds N, 2N, ... trials; the joint climb from their α-mixture runs the rest). Default: 30 % of --trials each of two sources (60 % split among the sources), at least 10.")] = None,
     explore_floor: Annotated[Optional[float], typer.Option("--explore-floor", min=0.0, max=0.5, help="One-source greedy learning: run the greedy policy mixed with the uniform one so that each of its probabilities is at least this (tables and controllers; ε-exploration); the search and --out keep --floor. Off by default.")] = None,
     pessimism: Annotated[Optional[float], typer.Option("--pessimism", min=0.0, help="One-source greedy learning: search the estimate less C sigma sqrt(sum w~^2) (C times its standard error were the returns' spread the same everywhere; 1/ESS of the whole-history weights) instead of the estimate, so the policy run is one the data supports. Off (0) by default.")] = None,
+    constraint_pessimism: ConstraintPessimismOpt = None,
     step_size: Annotated[float, typer.Option("--step-size", min=0.0, help="REINFORCE and SARSA: initial step size α₀.")] = 0.01,
     step_decay: Annotated[float, typer.Option("--step-decay", min=0.0, help="REINFORCE and SARSA: α_t = α₀ / (1 + decay·t).")] = 0.0,
     baseline: Annotated[Optional[float], typer.Option("--baseline", min=0.0, max=1.0, help="REINFORCE: decay of the moving-average return baseline (omit with --no-baseline).")] = 0.9,
@@ -715,7 +722,7 @@ def learn(
                  "--init": init, "--until-stable": until_stable, "--search-tol": search_tol is not None,
                  "--external-memory": external_memory, "--memory-states": memory_states, "--features": features,
                  "--explore random": explore is not Explore.greedy, "--explore-floor": explore_floor,
-                 "--pessimism": pessimism}
+                 "--pessimism": pessimism, "--constraint-pessimism": constraint_pessimism}
         _learn_sarsa(env, store, trials, seed, out, step_size, step_decay, _parse_env_kwargs(env_kwargs), as_json,
                      [k for k, v in given.items() if v])
         return
@@ -739,7 +746,7 @@ def learn(
             floor=floor, constraints=constraint or (), method=m, weights=w, beta=b,
             reinforce_options={"step_size": step_size, "step_decay": step_decay, "baseline": None if no_baseline else baseline},
             stall_window=stall_window, search_tol=search_tol, phase_trials=phase_trials,
-            explore_floor=explore_floor, pessimism=pessimism,
+            explore_floor=explore_floor, pessimism=pessimism, constraint_pessimism=constraint_pessimism,
         )
     d = result.to_dict(sources)
     if as_json:

@@ -119,6 +119,9 @@ class VectorObjective:
     bounds: Sequence[Bound] = ()
     theta_max: float | None = None
     componentwise: bool = False
+    #: per-source C·σ̂ₖ (:func:`constraint_slack`): a bound counts as met only by
+    #: R̂ₖ ∓ C·σ̂ₖ·√Σw̃² (``None``: by the estimate itself)
+    slack: np.ndarray | None = None
 
     def _policy(self, theta: np.ndarray) -> Policy | None:
         try:
@@ -161,7 +164,7 @@ class VectorObjective:
         if self.theta_max is not None and vg.sum_sq > self.theta_max:
             return False
         srcs = self.data.batch.sources
-        return _meets(vg.values, self.bounds, srcs)
+        return _meets(vg.values, self.bounds, srcs, vg.sum_sq, self.slack)
 
     def scalar(self, weights: np.ndarray):
         """A function for :func:`conjugate_gradient_ascent`: weights · R(θ), −inf if infeasible."""
@@ -303,8 +306,13 @@ def bounded_maximize(
     floor: float = DEFAULT_FLOOR,
     max_iter: int = 100,
     label: str = "maximise",
+    constraint_pessimism: float = 0.0,
 ) -> MultiResult:
     """Maximise ``weights · R`` subject to ``bounds`` (thesis §4.3.1).
+
+    ``constraint_pessimism`` C: a bound counts as met only by the estimate less C times
+    its standard error (:func:`constraint_slack`), in the search, in the choice of its
+    start and in the choice of the bound to push.
 
     If no sampled policy of the class meets every bound, the bounds are taken in the
     order given: with i the first bound that no sampled policy meets together with all
@@ -317,13 +325,14 @@ def bounded_maximize(
     sources = data.batch.sources
     bounds = tuple(bounds)
     starts, vals = start_values(data, template, normalized, theta_max)
+    slack = constraint_slack(data, constraint_pessimism)
 
     def meets(j: int, upto: int) -> bool:
-        return _meets(vals[j][0], bounds[:upto], sources)
+        return _meets(vals[j][0], bounds[:upto], sources, vals[j][1], slack)
 
     target_w, active, phase = np.asarray(weights, float), bounds, label
     feasible_starts = [j for j in vals if meets(j, len(bounds))]
-    i = pushed_bound(bounds, [v for v, _ in vals.values()], sources)
+    i = pushed_bound(bounds, [v for v, _ in vals.values()], sources, [q for _, q in vals.values()], slack)
     if i is not None:
         b = bounds[i]
         target_w = np.zeros(len(sources))
@@ -331,7 +340,7 @@ def bounded_maximize(
         active = bounds[:i]
         phase = f"seek feasibility: pushing {b} subject to {', '.join(map(str, active)) or 'nothing'}"
         feasible_starts = [j for j in vals if meets(j, i)]
-    obj = VectorObjective(data, template, normalized, active, theta_max)
+    obj = VectorObjective(data, template, normalized, active, theta_max, slack=slack)
     constraints = template.constraints(floor)
     if feasible_starts:
         j = max(feasible_starts, key=lambda k: float(target_w @ vals[k][0]))
@@ -352,6 +361,8 @@ def bounded_maximize(
     best = template.with_params(res.theta)
     est = MixtureEstimator(normalized).estimate(best, data)
     details = {"pushing": None if i is None else str(bounds[i])} if bounds else {}
+    if bounds and slack is not None:
+        details["constraint_pessimism"] = float(constraint_pessimism)
     out = MultiResult(best, est, "bounded" if bounds else "single", bounds, phase, res.converged, res.message, details)
     if bounds and not out.feasible:
         out = MultiResult(best, est, out.method, bounds, phase, res.converged,
@@ -359,8 +370,32 @@ def bounded_maximize(
     return out
 
 
-def _meets(values: np.ndarray, bounds: Sequence[Bound], sources: Sequence[str]) -> bool:
-    return all(b.margin(values[_index(sources, b.source)]) >= 0 for b in bounds)
+def _meets(values: np.ndarray, bounds: Sequence[Bound], sources: Sequence[str], sum_sq: float = 0.0,
+           slack: np.ndarray | None = None) -> bool:
+    """Every bound met by ``values``, or, with ``slack``, by the pessimistic values
+    R̂ₖ − sign·slackₖ·√Σw̃² (:func:`constraint_slack`)."""
+    if slack is None:
+        return all(b.margin(values[_index(sources, b.source)]) >= 0 for b in bounds)
+    if not np.isfinite(sum_sq):
+        return not bounds
+    root = math.sqrt(max(float(sum_sq), 0.0))
+    return all(b.margin(values[k] - b.sign * slack[k] * root) >= 0
+               for b, k in ((b, _index(sources, b.source)) for b in bounds))
+
+
+def constraint_slack(data: ReplayData, pessimism: float) -> np.ndarray | None:
+    """``[K]`` C·σ̂ₖ, with σ̂ₖ the standard deviation of the stored returns of source k:
+    a bound on source k is then met only when R̂ₖ − C·σ̂ₖ·√Σw̃² ≥ c (``<=``:
+    R̂ₖ + C·σ̂ₖ·√Σw̃² ≤ c), the estimate less C times its standard error were the
+    returns' spread the same everywhere (σ̂√Σw̃² = σ̂/√ESS; the score of
+    :func:`isreplay.learn.final_choice`). Maximising one source subject to bounds on
+    others picks, among the policies whose estimates meet them, those whose estimates
+    happen to be high, so a policy that meets a bound by its estimate alone misses it
+    in truth (fig 5.8, issue 16). ``None`` for C = 0."""
+    if not pessimism:
+        return None
+    r = data.batch.returns
+    return pessimism * (r.std(axis=0) if len(r) > 1 else np.zeros(r.shape[1]))
 
 
 def start_values(
@@ -400,15 +435,18 @@ def _many_values(policies: Sequence[Policy], data: ReplayData, normalized: bool)
     return out
 
 
-def pushed_bound(bounds: Sequence[Bound], values: Sequence[np.ndarray], sources: Sequence[str]) -> int | None:
+def pushed_bound(bounds: Sequence[Bound], values: Sequence[np.ndarray], sources: Sequence[str],
+                 sum_sqs: Sequence[float] | None = None, slack: np.ndarray | None = None) -> int | None:
     """The bound that §4.3.1 pushes: ``None`` when some sampled policy's estimates
     (``values``, one [K] vector each) meet every bound, else the index i of the first
     bound that no sampled policy meets together with all earlier ones (0 when there
-    are none)."""
+    are none). With ``slack``, met by their pessimistic values (``sum_sqs``: each
+    policy's Σw̃²; :func:`_meets`)."""
     bounds = tuple(bounds)
+    sum_sqs = [0.0] * len(values) if sum_sqs is None else list(sum_sqs)
 
     def ok(upto: int) -> bool:
-        return any(_meets(v, bounds[:upto], sources) for v in values)
+        return any(_meets(v, bounds[:upto], sources, q, slack) for v, q in zip(values, sum_sqs))
 
     if not bounds or ok(len(bounds)):
         return None
@@ -417,12 +455,13 @@ def pushed_bound(bounds: Sequence[Bound], values: Sequence[np.ndarray], sources:
 
 def feasibility_phase(
     data: ReplayData, template: Policy, bounds: Sequence[Bound], normalized: bool = True,
-    theta_max: float | None = None,
+    theta_max: float | None = None, constraint_pessimism: float = 0.0,
 ) -> int | None:
     """:func:`pushed_bound` on the store's sampled policies: which bound
     :func:`bounded_maximize` would push on ``data`` (``None``: none, it maximises)."""
     _, vals = start_values(data, template, normalized, theta_max)
-    return pushed_bound(bounds, [v for v, _ in vals.values()], data.batch.sources)
+    return pushed_bound(bounds, [v for v, _ in vals.values()], data.batch.sources, [q for _, q in vals.values()],
+                        constraint_slack(data, constraint_pessimism))
 
 
 # --------------------------------------------------------------------------- joint maximisation
@@ -639,6 +678,7 @@ def choose_policy(
     normalized: bool = True,
     theta_max: float | None = None,
     floor: float = DEFAULT_FLOOR,
+    constraint_pessimism: float = 0.0,
 ) -> MultiResult:
     """The policy chosen by one of the chapter-4 methods on the current estimates.
 
@@ -648,17 +688,19 @@ def choose_policy(
     """
     k = len(data.batch.sources)
     kw = dict(normalized=normalized, theta_max=theta_max, floor=floor)
+    if constraint_pessimism and method not in ("single", "sum"):
+        raise PolicyError(f"constraint pessimism applies to bounded single-source or weighted-sum search, not {method!r}")
     if method == "single":
         e = np.zeros(k)
         e[maximize] = 1.0
-        return bounded_maximize(data, template, e, bounds, **kw)
+        return bounded_maximize(data, template, e, bounds, constraint_pessimism=constraint_pessimism, **kw)
     if weights is None:
         raise PolicyError(f"method {method!r} needs weights over the {k} sources")
     w = np.asarray(weights, float)
     if w.shape != (k,) or np.any(w < 0) or w.sum() <= 0:
         raise PolicyError(f"weights must be {k} non-negative numbers, got {list(weights)}")
     if method == "sum":
-        return weighted_sum_maximize(data, template, w, bounds, **kw)
+        return weighted_sum_maximize(data, template, w, bounds, constraint_pessimism=constraint_pessimism, **kw)
     w = w / w.sum()
     if method == "mixture":
         return mixture_of_optima(data, template, w, bounds, **kw)

@@ -168,3 +168,36 @@ def test_cli_learn_with_both_options_writes_a_floored_policy(capsys, tmp_path):
     data = Store.open(tmp_path / "s").load()
     assert all(data.policies[j].params.min() >= 0.05 - 1e-12 for j in data.policy_index[1:])
     assert out.exists()
+
+
+@pytest.mark.parametrize("env, extra, needle", [
+    ("isreplay/Tiger-v0", ["--constraint-pessimism", "1"], "--constraint-pessimism applies to bounded search: give a --constraint"),
+    ("isreplay/Cooperate-v0", ["--joint", "--weights", "0.5,0.5", "--constraint", "source2>=5", "--constraint-pessimism", "1"],
+     "--constraint-pessimism applies to bounded single-source or weighted-sum search (not --method joint)"),
+])
+def test_cli_refuses_constraint_pessimism_without_a_bounded_search(capsys, tmp_path, env, extra, needle):
+    code, _, err = _cli(capsys, ["learn", env, "--store", str(tmp_path / "s"), "--policy-class", "tabular",
+                                 "--trials", "3", "--seed", "0", *extra])
+    assert code == 1, err
+    assert needle in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "s").exists()
+
+
+def test_cli_optimize_with_constraint_pessimism_meets_the_bound_by_its_lower_value(capsys, tmp_path):
+    store, out = tmp_path / "s", tmp_path / "p.json"
+    code, _, err = _cli(capsys, ["learn", "isreplay/Cooperate-v0", "--store", str(store), "--policy-class", "tabular",
+                                 "--trials", "40", "--seed", "0", "--explore", "random", "--maximize", "source1"])
+    assert code == 0, err
+    code, stdout, err = _cli(capsys, ["optimize", str(store), "--policy-class", "tabular", "--maximize", "source1",
+                                      "--constraint", "source2>=8", "--constraint-pessimism", "1", "--out", str(out),
+                                      "--json"])
+    assert code == 0, err
+    d = json.loads(stdout)
+    sigma = float(Store.open(store).load().batch.returns[:, 1].std())
+    s2 = d["sources"]["source2"]
+    assert d["constraint_pessimism"] == 1.0 and d["feasible"] is True
+    assert s2["value"] - sigma * np.sqrt(s2["sum_sq_weights"]) >= 8 - 1e-9
+    code, stdout, _ = _cli(capsys, ["optimize", str(store), "--policy-class", "tabular", "--maximize", "source1",
+                                    "--constraint", "source2>=8", "--out", str(out), "--json"])
+    p2 = json.loads(stdout)["sources"]["source2"]  # without it the search sits on the bound by the estimate alone
+    assert code == 0 and p2["value"] - sigma * np.sqrt(p2["sum_sq_weights"]) < 8

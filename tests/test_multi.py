@@ -12,6 +12,7 @@ from isreplay.data import TrialBatch
 from isreplay.estimators import MixtureEstimator, ReplayData
 from isreplay.multi import (
     Bound,
+    _meets,
     bounded_maximize,
     constrained_unit_direction,
     hypervolume,
@@ -193,6 +194,36 @@ def test_bounded_maximisation_meets_the_bound_and_beats_feasible_samples(coop_da
         e = est.estimate(p, coop_data)
         if e.sources["source2"].value >= 12:
             assert r.estimate.sources["source1"].value >= e.sources["source1"].value - 1e-6
+
+
+def test_pessimistic_bound_is_met_by_the_estimate_less_its_standard_error():
+    sources = ("a", "b")
+    v, slack = np.array([5.0, 10.0]), np.array([0.0, 2.0])
+    assert _meets(v, [Bound.parse("b>=9")], sources, 0.25, slack)  # 10 - 2·0.5 = 9
+    assert not _meets(v, [Bound.parse("b>=9")], sources, 0.36, slack)  # 10 - 2·0.6 = 8.8
+    assert not _meets(v, [Bound.parse("b<=11")], sources, 0.36, slack)  # 10 + 1.2 = 11.2
+    assert _meets(v, [Bound.parse("b<=11")], sources, 0.36)  # no slack: the estimate alone
+    assert not _meets(v, [Bound.parse("b>=0")], sources, float("nan"), slack)  # undefined Σw̃²: not met
+
+
+def test_bounded_maximisation_with_constraint_pessimism_keeps_a_standard_error_of_margin(coop_data):
+    """The chosen policy meets source2 >= 14 by R̂₂ − C·σ̂₂·√Σw̃², and beats every stored
+    policy that meets it so (C = 1, σ̂₂ the stored source2 returns' sd)."""
+    template = TabularPolicy.uniform(7, 3)
+    sigma = float(coop_data.batch.returns[:, 1].std())
+    r = bounded_maximize(coop_data, template, np.array([1.0, 0.0]), [Bound.parse("source2>=14")],
+                         constraint_pessimism=1.0)
+    s2 = r.estimate.sources["source2"]
+    assert r.details["constraint_pessimism"] == 1.0 and r.details["pushing"] is None
+    assert s2.value - sigma * np.sqrt(s2.sum_sq_weights) >= 14 - 1e-9
+    plain = bounded_maximize(coop_data, template, np.array([1.0, 0.0]), [Bound.parse("source2>=14")])
+    assert plain.estimate.sources["source2"].value - sigma * np.sqrt(
+        plain.estimate.sources["source2"].sum_sq_weights) < 14  # the plain choice leans on its estimate
+    est = MixtureEstimator()
+    for p in coop_data.policies:
+        e = est.estimate(p, coop_data).sources
+        if e["source2"].value - sigma * np.sqrt(e["source2"].sum_sq_weights) >= 14:
+            assert r.estimate.sources["source1"].value >= e["source1"].value - 1e-6
 
 
 def test_unmeetable_constraint_is_reported_infeasible_with_its_margin(coop_data, capsys, tmp_path):
