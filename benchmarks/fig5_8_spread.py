@@ -4,11 +4,15 @@ For each profit constraint c = −15, −10, …, 15, one run of bounded maximis
 (thesis §4.3; §5.3.2) from an empty store, as ``isreplay learn`` does it:
 
     isreplay learn isreplay/MarketSpread-v0 --store S --policy-class tabular \\
-        --maximize spread --constraint 'profit>=c' --theta 0.03 --until-stable \\
-        --env-kwargs '{"noise": 0.2}' --trials MAX --seed SEED --out p.json
+        --maximize spread --constraint 'profit>=c' --constraint-pessimism 3 --theta 0.03 \\
+        --until-stable --env-kwargs '{"noise": 0.2}' --trials MAX --seed SEED --out p.json
 
 (the agent observes the spread, clipped at 4, and only narrows, keeps or widens it; the
-midquote follows the built-in reflex of fig 5.7). The policy it writes is judged by
+midquote follows the built-in reflex of fig 5.7). ``--constraint-pessimism 3`` (the
+default here; ``--constraint-pessimism 0`` for the bound on the estimate alone) counts the
+bound as met only by the profit estimate less 3·σ̂·√Σw̃²: maximising the spread picks,
+among the policies whose profit estimates meet c, those whose estimates happen to be
+high, and without it every policy's true profit fell 2-9 below its constraint (seed 0). The policy it writes is judged by
 10,000 separate trials (vectorised; the thesis's judgement): its expected profit and
 its average spread per step (−spread return / T). Printed: the table, the estimate
 each run ended with, and issue 16's must-show: the spread falls monotonically as the
@@ -41,6 +45,10 @@ import fig5_common as C  # noqa: E402
 NOISE = 0.2
 CONSTRAINTS = (-15, -10, -5, 0, 5, 10, 15)
 NEAR = 3.0
+#: ``learn --constraint-pessimism`` of the runs. Measured (seed 0, c = -15 ... 15, true
+#: profit less c): 0: -9.0 ... -2.2 (2/7 within 3); 1: -7.9 ... -1.3 (3/7); 3: -5.1 ...
+#: +1.7 (5/7); 4: -4.0 ... +3.2 (5/7).
+CONSTRAINT_PESSIMISM = 3.0
 
 
 @dataclass(frozen=True)
@@ -50,7 +58,7 @@ class Job:
     trials: int
     eval_trials: int = 10_000
     theta: float | None = C.THETA
-    constraint_pessimism: float | None = None
+    constraint_pessimism: float | None = CONSTRAINT_PESSIMISM
 
 
 def run_job(job: Job) -> dict:
@@ -122,8 +130,9 @@ def main(argv=None) -> int:
     p.add_argument("--trials", type=int, default=1500)
     p.add_argument("--eval-trials", type=int, default=10_000)
     p.add_argument("--near", type=float, default=NEAR)
-    p.add_argument("--constraint-pessimism", type=float, default=None, metavar="C",
-                   help="learn --constraint-pessimism C: a bound is met only by R̂ − C·σ̂·√Σw̃²")
+    p.add_argument("--constraint-pessimism", type=float, default=CONSTRAINT_PESSIMISM, metavar="C",
+                   help="learn --constraint-pessimism C: the bound is met only by R̂ − C·σ̂·√Σw̃² "
+                        f"(default {CONSTRAINT_PESSIMISM:g}; 0: by the estimate)")
     p.add_argument("--quick", action="store_true", help="constraints -10, 0, 10; 200 trials; 2,000 judging trials")
     p.add_argument("--workers", type=int, default=C.MAX_WORKERS)
     p.add_argument("--out", type=Path, default=H.DEFAULT_OUT)
@@ -142,19 +151,21 @@ def main(argv=None) -> int:
     rows = C.run_all(jobs, args.workers, fn=run_job, note=note)
     seconds = time.perf_counter() - t0
     verdict = {s: check([r for r in rows if r["job"]["seed"] == s], args.near) for s in args.seeds}
-    record = {"rows": rows, "check": verdict, "seconds": seconds, "noise": NOISE}
+    record = {"rows": rows, "check": verdict, "seconds": seconds, "noise": NOISE,
+              "constraint_pessimism": args.constraint_pessimism}
     png = plot(rows, args.out / "fig5_8_spread.png")
     H.write_json(record, args.out / "fig5_8_spread.json")
     if args.json:
         print(json.dumps(H.to_jsonable(record), indent=1))
     else:
-        H.print_table(["c", "seed", "profit (10,000 trials)", "spread per step", "trials", "estimate (spread source)"],
+        H.print_table(["c", "seed", f"profit ({args.eval_trials:,} trials)", "spread per step", "trials", "estimate (spread source)"],
                       [[f"{r['job']['c']:g}", r["job"]["seed"], f"{r['profit']:.2f} ± {r['profit_se']:.2f}",
                         f"{r['spread']:.3f} ± {r['spread_se']:.3f}",
                         f"{r['n_trials']}{' (stable)' if r['stopped_stable'] else ''}",
                         "undefined" if r["estimate_spread"] is None else f"{r['estimate_spread']:.1f}"]
                        for r in sorted(rows, key=lambda r: (r["job"]["seed"], r["job"]["c"]))],
-                      title="fig 5.8: maximise the spread source subject to profit >= c (noise 0.2)")
+                      title="fig 5.8: maximise the spread source subject to profit >= c (noise 0.2, "
+                            f"--constraint-pessimism {args.constraint_pessimism:g})")
         for s, v in verdict.items():
             print(f"seed {s}: spread monotone as the constraint is relaxed: {'yes' if v['monotone'] else 'NO'}; "
                   f"profit >= c - {args.near:g} on {sum(x['ok'] for x in v['near'])}/{v['runs']}, within "
