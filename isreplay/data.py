@@ -165,6 +165,20 @@ class TrialBatch:
             return self.__dict__["counts"].toarray()
         return counts_dense(self.observations, self.actions, self.offsets, self.n_observations, self.n_actions)
 
+    @cached_property
+    def cells(self) -> np.ndarray | None:
+        """``(N,)`` int64 ``x * A + a`` of each step (the flat index of its (observation,
+        action) pair in a row-major ``[X, A]`` table), or ``None`` unless every
+        observation and action is in range (cached; :meth:`TabularPolicy.prefix_log_likelihood`)."""
+        self._need_discrete()
+        obs, act = self.observations, self.actions
+        if len(obs) and (obs.min() < 0 or obs.max() >= self.n_observations or act.min() < 0
+                         or act.max() >= self.n_actions):
+            return None
+        cells = obs.astype(np.int64) * self.n_actions + act
+        cells.setflags(write=False)
+        return cells
+
     def counts_matrix(self, dense_max_columns: int = DENSE_MAX_COLUMNS):
         """:attr:`counts`, as a dense array when it has few columns (faster products)."""
         if self.n_observations * self.n_actions <= dense_max_columns:
@@ -370,6 +384,13 @@ def segment_cumsum(values: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """
     v = np.asarray(values, dtype=np.float64)
     lengths = np.diff(offsets)
+    if len(v):
+        cs = np.cumsum(v, axis=0)
+        if np.isfinite(cs[-1]).all():  # no -inf entry (nor +inf, nan): the same numbers, two passes fewer
+            first = offsets[:-1] - 1  # the last step before each trial (-1: none)
+            before = cs[np.maximum(first, 0)]
+            before[first < 0] = 0.0
+            return cs - np.repeat(before, lengths, axis=0)
     start = np.repeat(offsets[:-1], lengths)
     neg = np.isneginf(v)
     cs = np.cumsum(np.where(neg, 0.0, v), axis=0)

@@ -46,19 +46,54 @@ from isreplay.policies.base import Policy
 
 
 # --------------------------------------------------------------------------- math
+class _StepLayout:
+    """The index arrays of one trial layout (``offsets``) that every per-decision
+    evaluation on it uses and no target changes: each step's position, the trials'
+    lengths and their order by length (read-only; :func:`_layout`)."""
+
+    def __init__(self, offsets: np.ndarray):
+        self.offsets = np.array(offsets, copy=True)
+        lengths = np.diff(self.offsets)
+        self.lengths = lengths
+        self.t_max = int(lengths.max(initial=0))
+        self.pos = np.arange(int(self.offsets[-1])) - np.repeat(self.offsets[:-1], lengths)
+        self.equal = bool(self.t_max) and int(lengths.min()) == self.t_max
+        self.order = np.argsort(lengths, kind="stable")
+        self.ended = np.searchsorted(lengths[self.order], np.arange(self.t_max), side="right")  # trials with T_i ≤ t
+        self.live = lengths > 0
+        self.last = self.offsets[1:][self.live] - 1
+        for a in (self.offsets, self.lengths, self.pos, self.order, self.ended, self.live, self.last):
+            a.setflags(write=False)
+
+
+_LAYOUTS: list[_StepLayout] = []
+_LAYOUT_SLOTS = 4
+
+
+def _layout(offsets: np.ndarray) -> _StepLayout:
+    """The :class:`_StepLayout` of ``offsets``, kept for the last few layouts seen (found
+    by content, O(n) in the trials, so a search's hundreds of evaluations on one store
+    build it once)."""
+    for lay in _LAYOUTS:
+        if len(lay.offsets) == len(offsets) and np.array_equal(lay.offsets, offsets):
+            return lay
+    lay = _StepLayout(offsets)
+    _LAYOUTS.insert(0, lay)
+    del _LAYOUTS[_LAYOUT_SLOTS:]
+    return lay
+
+
 def step_positions(offsets: np.ndarray) -> np.ndarray:
-    """``[N]`` the step index t of each flat step within its trial."""
-    lengths = np.diff(offsets)
-    return np.arange(int(offsets[-1])) - np.repeat(offsets[:-1], lengths)
+    """``[N]`` the step index t of each flat step within its trial (read-only, cached)."""
+    return _layout(offsets).pos
 
 
 def final_log_weights(log_w: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """``[n]`` each trial's last prefix log-weight (0 for a trial of no steps: no decision,
     weight 1)."""
-    lengths = np.diff(offsets)
-    out = np.zeros(len(lengths))
-    live = lengths > 0
-    out[live] = log_w[offsets[1:][live] - 1]
+    lay = _layout(offsets)
+    out = np.zeros(len(lay.lengths))
+    out[lay.live] = log_w[lay.last]
     return out
 
 
@@ -90,14 +125,11 @@ def absorbed_log_totals(log_w: np.ndarray, offsets: np.ndarray, power: float = 1
 
     ``log_w`` ``[N]`` are flat per-step log-weights; ``offsets`` the trials' offsets.
     """
-    lengths = np.diff(offsets)
-    t_max = int(lengths.max(initial=0))
-    pos = step_positions(offsets)
-    lw = power * log_w
-    live, live_max = _grouped_logsumexp(lw, pos, t_max, bool(t_max) and int(lengths.min()) == t_max)
-    order = np.argsort(lengths, kind="stable")
+    lay = _layout(offsets)
+    t_max, pos, order, ended = lay.t_max, lay.pos, lay.order, lay.ended  # ended: trials with T_i ≤ t
+    lw = log_w if power == 1.0 else power * log_w
+    live, live_max = _grouped_logsumexp(lw, pos, t_max, lay.equal)
     f = power * final_log_weights(log_w, offsets)[order]
-    ended = np.searchsorted(lengths[order], np.arange(t_max), side="right")  # trials with T_i ≤ t
     with np.errstate(invalid="ignore"):
         acc = np.logaddexp.accumulate(f) if len(f) else f
         accmax = np.maximum.accumulate(f) if len(f) else f
@@ -215,6 +247,24 @@ def per_decision_normalized(log_w: np.ndarray, rewards: np.ndarray, offsets: np.
     t = int(np.argmin(log_ess))
     return PerDecisionResult(value, stderr, float(np.exp(log_ess[t])), float(np.exp(-log_ess[t])),
                              float(np.max(share)), _return_ess(terms), False)
+
+
+def per_decision_normalized_point(log_w: np.ndarray, rewards: np.ndarray, offsets: np.ndarray
+                                  ) -> tuple[np.ndarray, float, bool]:
+    """``(value, sum_sq_weights, degenerate)`` of :func:`per_decision_normalized`, the same
+    numbers computed the same way, without the standard error and the other diagnostics
+    (a search's starting points need only these)."""
+    n = len(offsets) - 1
+    k = rewards.shape[1]
+    if int(offsets[-1]) == 0:
+        return np.zeros(k), 1.0 / n, False
+    log_d1, _, log_ess, _ = _step_diagnostics(log_w, offsets)
+    if log_d1[-1] == -np.inf:
+        return np.full(k, np.nan), np.nan, True
+    wt = np.exp(log_w - log_d1[step_positions(offsets)])
+    value = (wt[:, None] * rewards).sum(axis=0)
+    t = int(np.argmin(log_ess))
+    return value, float(np.exp(-log_ess[t])), False
 
 
 # --------------------------------------------------------------------------- denominators

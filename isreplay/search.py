@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import warnings
+import weakref
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -79,7 +80,7 @@ def _update_active(x: np.ndarray, g: np.ndarray, c: Constraints, box: np.ndarray
     active = np.zeros(c.dim, dtype=bool)
     lo, hi = _at_lower(x, c), x >= c.high - 1e-12
     active[box] = (lo[box] & (g[box] <= 0)) | (hi[box] & (g[box] >= 0))
-    for s, e in c.blocks:
+    for s, e in _blocks_to_release(lo, g, c, active):
         at_floor = lo[s:e].copy()
         # release floor constraints one by one while the gradient points inward
         while True:
@@ -95,6 +96,72 @@ def _update_active(x: np.ndarray, g: np.ndarray, c: Constraints, box: np.ndarray
     return active
 
 
+def _blocks_to_release(lo: np.ndarray, g: np.ndarray, c: Constraints, active: np.ndarray) -> list[tuple[int, int]]:
+    """The simplex blocks :func:`_update_active` must still release floor constraints in
+    one by one; every other block's active set is written into ``active``.
+
+    All blocks of one size at once: a block with no entry at its floor, or none free, or
+    whose largest gradient entry at the floor is at most the mean of its free entries
+    less a bound on that mean's rounding error (so at most the exact mean: nothing is
+    released) keeps its floor entries active. The others, for blocks of fewer than
+    :data:`_SEQUENTIAL_SUM` entries with finite gradients, run the release loop side by
+    side; their means are the same sums, added left to right, that ``ndarray.mean``
+    takes of so few entries, so the active sets are the loop's exactly. The rest (larger
+    blocks, non-finite gradients) are returned for the loop."""
+    eps = np.finfo(float).eps
+    left = []
+    for idx in c._block_groups:
+        at, gb = lo[idx], g[idx]  # [blocks, k]
+        k = idx.shape[1]
+        free = ~at
+        n_free = free.sum(axis=1)
+        some = at.any(axis=1)
+        finite = np.isfinite(gb).all(axis=1)
+        with np.errstate(invalid="ignore", over="ignore"):
+            mean = np.where(free, gb, 0.0).sum(axis=1) / np.maximum(n_free, 1)
+            err = 4.0 * k * eps * np.where(free, np.abs(gb), 0.0).sum(axis=1) / np.maximum(n_free, 1)
+            top = np.where(at, gb, -np.inf).max(axis=1)
+            settled = ~some | (n_free == 0) | (finite & (top <= mean - err))
+        rows = idx[settled & some]
+        active[rows] = lo[rows]
+        if k < _SEQUENTIAL_SUM:
+            side = ~settled & finite
+            if side.any():
+                rows = idx[side]
+                active[rows] = _release_rows(at[side], gb[side])
+            left.extend((int(r[0]), int(r[-1]) + 1) for r in idx[~settled & ~finite])
+        else:
+            left.extend((int(r[0]), int(r[-1]) + 1) for r in idx[~settled])
+    return left
+
+
+#: ``ndarray.mean`` of fewer entries than this adds them left to right (numpy's pairwise
+#: summation unrolls from 8 on), which :func:`_release_rows` repeats exactly.
+_SEQUENTIAL_SUM = 8
+
+
+def _release_rows(at: np.ndarray, gb: np.ndarray) -> np.ndarray:
+    """The release loop of :func:`_update_active` for many blocks of one size (fewer than
+    :data:`_SEQUENTIAL_SUM` entries, finite gradients) at once: each round every block
+    whose largest-gradient entry at its floor exceeds the mean gradient of its free
+    entries (+1e-15) releases that entry (the first such, as ``np.argmax``)."""
+    at = at.copy()
+    rows = np.arange(len(at))
+    while True:
+        free = ~at
+        n_free = free.sum(axis=1)
+        total = np.zeros(len(at))
+        for col in range(at.shape[1]):  # left to right over the free entries, as ndarray.mean
+            total = total + np.where(free[:, col], gb[:, col], 0.0)
+        mean = total / np.maximum(n_free, 1)
+        cand = at & (gb > (mean + 1e-15)[:, None]) & (n_free > 0)[:, None]
+        hit = cand.any(axis=1)
+        if not hit.any():
+            return at
+        j = np.argmax(np.where(cand, gb, -np.inf), axis=1)
+        at[rows[hit], j[hit]] = False
+
+
 def project_directions(G: np.ndarray, active: np.ndarray, c: Constraints) -> np.ndarray:
     """Project directions ``G`` [K, d] (or one, [d]) sharing one active set onto the
     subspace of the active constraints: active coordinates are zeroed, each simplex
@@ -105,10 +172,16 @@ def project_directions(G: np.ndarray, active: np.ndarray, c: Constraints) -> np.
         return D
     member = c.membership
     free = (~active).astype(float)
-    count = free @ member
+    block = c.block_index
+    inside = block >= 0
+    # the block sums of 0/1 entries and the spreading of one value per block over its
+    # coordinates are exact without the [dim, blocks] products; the mean of D keeps them
+    count = np.bincount(block[inside], weights=free[inside], minlength=len(c.blocks))
     mean = (D @ member) / np.maximum(count, 1.0)
-    D = D - (mean @ member.T) * free
-    D[..., (member @ (count <= 1)) > 0] = 0.0
+    spread = np.zeros_like(D)
+    spread[..., inside] = mean[..., block[inside]]
+    D = D - spread * free
+    D[..., inside & (count <= 1)[np.maximum(block, 0)]] = 0.0
     return D
 
 
@@ -294,15 +367,19 @@ def prefix_batch(batch: TrialBatch) -> TrialBatch:
                       batch.n_actions, batch.n_observations, batch.sources)
 
 
-def per_decision_normalized_grad(log_w: np.ndarray, rewards: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+def per_decision_normalized_grad(log_w: np.ndarray, rewards: np.ndarray, offsets: np.ndarray,
+                                 log_d1: np.ndarray | None = None) -> np.ndarray:
     """``[N]`` ∂R̂/∂ log w_{i,t} of the per-decision normalised estimate
     R̂ = Σ_t Σ_i w_{i,t} r_{i,t} / D_t, D_t = Σ_i w_{i,t} (ended trials keep their last
     weight in D_t; :func:`isreplay.per_decision.per_decision_normalized`), one source
     (``rewards`` ``[N]``): w̃_{i,t} (r_{i,t} − μ_t) for a live step, with μ_t the step's
-    normalised mean reward, and at a trial's last step also −w̃ Σ_{t' ≥ T_i} μ_t'/D_t'·w."""
+    normalised mean reward, and at a trial's last step also −w̃ Σ_{t' ≥ T_i} μ_t'/D_t'·w.
+    ``log_d1``: log D_t where already known (:func:`_per_decision_value_parts` of the same
+    ``log_w``)."""
     from isreplay.per_decision import absorbed_log_totals, final_log_weights, step_positions
 
-    log_d1, _ = absorbed_log_totals(log_w, offsets, 1.0)
+    if log_d1 is None:
+        log_d1, _ = absorbed_log_totals(log_w, offsets, 1.0)
     pos = step_positions(offsets)
     t_max = len(log_d1)
     with np.errstate(invalid="ignore", over="ignore"):
@@ -327,20 +404,28 @@ def per_decision_normalized_value(log_w: np.ndarray, rewards: np.ndarray, offset
     source, the value alone (:func:`isreplay.per_decision.per_decision_normalized` without
     its standard error): R̂ = Σ_t Σ_i w_{i,t} r_{i,t} / D_t; NaN where every whole-history
     weight is zero."""
+    value, ssq, _ = _per_decision_value_parts(log_w, rewards, offsets, sum_sq)
+    return value, ssq
+
+
+def _per_decision_value_parts(log_w: np.ndarray, rewards: np.ndarray, offsets: np.ndarray,
+                              sum_sq: bool = False) -> tuple[float, float, np.ndarray | None]:
+    """:func:`per_decision_normalized_value` and the log D_t it computed (``None`` where
+    none), for :func:`per_decision_normalized_grad` of the same weights."""
     from isreplay.per_decision import absorbed_log_totals, step_positions
 
     if int(offsets[-1]) == 0:
-        return 0.0, float(1.0 / max(len(offsets) - 1, 1))
+        return 0.0, float(1.0 / max(len(offsets) - 1, 1)), None
     log_d1, _ = absorbed_log_totals(log_w, offsets, 1.0)
     if log_d1[-1] == -np.inf:
-        return float("nan"), float("nan")
+        return float("nan"), float("nan"), log_d1
     with np.errstate(invalid="ignore", over="ignore"):
         value = float(np.exp(log_w - log_d1[step_positions(offsets)]) @ rewards)
     ssq = float("nan")
     if sum_sq:
         log_d2, _ = absorbed_log_totals(log_w, offsets, 2.0)
         ssq = float(np.exp(np.max(log_d2 - 2 * log_d1)))
-    return value, ssq
+    return value, ssq, log_d1
 
 
 def pessimistic_penalty(log_weights: np.ndarray, offsets: np.ndarray, scale: float) -> tuple[float, np.ndarray]:
@@ -365,12 +450,15 @@ def pessimistic_penalty(log_weights: np.ndarray, offsets: np.ndarray, scale: flo
 def per_decision_value(policy: Policy, data: ReplayData, source: int) -> tuple[float, float]:
     """(per-decision normalised estimate of one source, Σ w̃² at its worst step); NaNs if
     degenerate (:class:`isreplay.per_decision.PerDecisionEstimator`)."""
-    from isreplay.per_decision import PerDecisionEstimator
+    from isreplay.per_decision import PerDecisionEstimator, per_decision_normalized_point
 
-    r = PerDecisionEstimator(True).result(policy, data)
-    if r.degenerate or not np.isfinite(r.value[source]):
+    lw = PerDecisionEstimator(True).log_weights(policy, data)
+    if np.isnan(lw).any():
+        raise EstimationError("the target's importance weights are not numbers (NaN log-likelihood)")
+    value, sum_sq, degenerate = per_decision_normalized_point(lw, data.batch.rewards, data.batch.offsets)
+    if degenerate or not np.isfinite(value[source]):
         return (float("nan"), float("nan"))
-    return (float(r.value[source]), float(r.sum_sq_weights))
+    return (float(value[source]), float(sum_sq))
 
 
 def fsc_prefix_weighted_grad(policy, batch: TrialBatch, coef: np.ndarray) -> np.ndarray:
@@ -433,12 +521,13 @@ def prefix_weighted_grad(policy: Policy, data: ReplayData, coef: np.ndarray) -> 
         return fsc_prefix_weighted_grad(policy, batch, coef)
     if isinstance(policy, (TabularPolicy, FactoredPolicy, BoltzmannPolicy)):
         total = np.cumsum(coef[::-1])[::-1]
-        ends = np.concatenate([batch.offsets[1:], [batch.n_steps_total]])[np.repeat(
-            np.arange(batch.n_trials), batch.lengths)]
+        ends = np.repeat(batch.offsets[1:], batch.lengths)  # the end of each step's trial
         per_step = total - np.concatenate([total, [0.0]])[ends]  # Σ_{t' ≥ t} coef_{i,t'}
         if isinstance(policy, TabularPolicy):  # ∂ log π(x, a)/∂π(x, a) = 1/π(x, a): one bincount, O(N)
             probs = policy.params.ravel()
-            cell = batch.observations.astype(np.int64) * batch.n_actions + batch.actions
+            cell = batch.cells
+            if cell is None:
+                cell = batch.observations.astype(np.int64) * batch.n_actions + batch.actions
             w = np.bincount(cell, weights=per_step, minlength=probs.size)
             return np.divide(w, probs, out=np.zeros_like(w), where=w != 0)
         steps = TrialBatch(batch.observations, batch.actions, batch.rewards,
@@ -551,8 +640,13 @@ class EstimateObjective:
         batch = self.data.batch
         density = prefix_log_density(self.data)
         log_w = pol.prefix_log_likelihood(batch) - density
-        rewards = np.asarray(batch.rewards[:, self.source], dtype=float)
-        f, ssq = per_decision_normalized_value(log_w, rewards, batch.offsets, self.theta_max is not None)
+        kept = self.__dict__.get("_step_rewards")  # the same for every θ on this batch and source
+        if kept is not None and kept[0] is batch and kept[1] == self.source:
+            rewards = kept[2]
+        else:
+            rewards = np.asarray(batch.rewards[:, self.source], dtype=float)
+            self.__dict__["_step_rewards"] = (batch, self.source, rewards)
+        f, ssq, log_d1 = _per_decision_value_parts(log_w, rewards, batch.offsets, self.theta_max is not None)
         if not np.isfinite(f) or (self.theta_max is not None and ssq > self.theta_max):
             return -math.inf, None
         pen = None
@@ -564,7 +658,7 @@ class EstimateObjective:
             f -= pen[0]
         if not need_grad:
             return f, None
-        coef = per_decision_normalized_grad(log_w, rewards, batch.offsets)
+        coef = per_decision_normalized_grad(log_w, rewards, batch.offsets, log_d1)
         if pen is not None:
             coef = coef - pen[1]
         return f, prefix_weighted_grad(pol, self.data, coef)
@@ -589,11 +683,35 @@ def sampled_value(policy: Policy, data: ReplayData, source: int, normalized: boo
 
 def sampled_starts(data: ReplayData, template: Policy) -> list[int]:
     """Indices of the stored behaviour policies that can start a search of ``template``'s class."""
+    blocks = template.constraints().blocks
+    blocks = _CANONICAL_BLOCKS.setdefault(blocks, blocks)
+    n_params = template.n_params
     return [
         j for j, p in enumerate(data.policies)
-        if p is not None and type(p) is type(template) and p.n_params == template.n_params
-        and p.constraints().blocks == template.constraints().blocks
+        if p is not None and type(p) is type(template) and p.n_params == n_params
+        and _blocks(p) is blocks
     ]
+
+
+_BLOCKS: "weakref.WeakKeyDictionary[Policy, tuple]" = weakref.WeakKeyDictionary()
+_CANONICAL_BLOCKS: dict[tuple, tuple] = {}  # one object per distinct block layout
+
+
+def _blocks(policy: Policy) -> tuple:
+    """``policy.constraints().blocks`` as the one object kept for equal layouts (so equal
+    layouts are the same object), kept per policy (policies do not change; the learning
+    loop asks for every stored policy's on every trial)."""
+    try:
+        return _BLOCKS[policy]
+    except (KeyError, TypeError):
+        pass
+    b = policy.constraints().blocks
+    b = _CANONICAL_BLOCKS.setdefault(b, b)
+    try:
+        _BLOCKS[policy] = b
+    except TypeError:  # not weakly referable or not hashable
+        pass
+    return b
 
 
 def optimize_policy(

@@ -108,6 +108,14 @@ class Constraints:
         return [np.stack(rows) for rows in by_size.values()]
 
     @cached_property
+    def block_index(self) -> np.ndarray:
+        """[dim] int: the simplex block of each coordinate, −1 for a coordinate in none."""
+        b = np.full(self.dim, -1, dtype=np.int64)
+        for j, (s, e) in enumerate(self.blocks):
+            b[s:e] = j
+        return b
+
+    @cached_property
     def membership(self) -> np.ndarray:
         """[dim, blocks] 0/1 matrix: entry (i, j) is 1 when coordinate i is in simplex block j."""
         m = np.zeros((self.dim, len(self.blocks)))

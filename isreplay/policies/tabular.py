@@ -108,7 +108,9 @@ class TabularPolicy(Policy):
         from isreplay.data import segment_cumsum
 
         self._check_batch(batch)
-        return segment_cumsum(self.log_probs[batch.observations, batch.actions], batch.offsets)
+        cells = batch.cells
+        steps = self.log_probs[batch.observations, batch.actions] if cells is None else self.log_probs.ravel().take(cells)
+        return segment_cumsum(steps, batch.offsets)
 
     def log_likelihood_grad(self, batch: TrialBatch) -> tuple[np.ndarray, np.ndarray]:
         """∂ log A / ∂π(x, a) = N_h(x, a) / π(x, a)."""
