@@ -33,7 +33,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from isreplay.data import Trial, TrialBatch
-from isreplay.errors import IsReplayError, StoreError
+from isreplay.errors import IsReplayError, PolicyError, StoreError
 from isreplay.estimators import ReplayData, behaviour_log_likelihoods, logsumexp_rows
 from isreplay.policies import DEFAULT_FLOOR, Policy
 from isreplay.search import SEARCH_FTOL, ConvergenceWarning, optimize_policy, per_decision_applies, sampled_value
@@ -46,6 +46,12 @@ except ImportError:  # pragma: no cover - not POSIX: no advisory locks
     fcntl = None
 
 CANDIDATES = 16
+#: :class:`IncrementalReplay` grows the per-decision denominators a trial at a time once
+#: the store holds more (step, behaviour policy) pairs than this (one block of
+#: :func:`isreplay.per_decision.compute_prefix_log_density`); below, they are recomputed
+#: from scratch each trial (O(N·P), bit for bit what they were). Taxi-v4 at 400 trials:
+#: 76,000 steps x 400 policies, 0.65-1 s a trial recomputed.
+INCREMENTAL_PREFIX_ELEMENTS = 2_000_000
 #: Greedy trials in a row that returned exactly the estimate before a neighbour is tried.
 STALL_WINDOW = 2
 
@@ -105,8 +111,48 @@ class IncrementalReplay:
         )
         density = np.where(prop, log_sum, log_sum - np.log(self.n_spec))
         data._log_density = density
+        self._grow_prefix_density(old, data, new_batch, policy, used)
         self.data = data
         return data
+
+    def _grow_prefix_density(self, old: ReplayData, data: ReplayData, new_batch: TrialBatch, policy: Policy,
+                             used: np.ndarray) -> None:
+        """The per-decision denominators of ``data`` from those of ``old``, where ``old``
+        has them (:func:`isreplay.per_decision.prefix_log_density`), the same way as the
+        whole-history ones: the unnormalised prefix log-sums of the old steps take the new
+        trial's policy once more (one new column, O(N)) and the new trial's steps are
+        scored under every behaviour policy with its multiplicity (one new row), instead
+        of the [N, P] recomputation (O(N·P) per trial). The same sums added in another
+        order: equal to :func:`isreplay.per_decision.compute_prefix_log_density` up to
+        rounding, so a search on them may take another path. Only for stores of more than
+        :data:`INCREMENTAL_PREFIX_ELEMENTS` (step, behaviour policy) pairs: on smaller ones
+        (every world the tests pin) that function recomputes them, as before. Left to it
+        too (nothing kept) for anything unusual: a step with no finite density, a class
+        without prefix likelihoods, a non-finite return."""
+        from isreplay.per_decision import _PREFIX_DENSITY, behaviour_prefix_log_likelihoods
+
+        have = _PREFIX_DENSITY.get(old)
+        if (have is None or data.batch.n_steps_total * len(used) <= INCREMENTAL_PREFIX_ELEMENTS
+                or np.any(data.propensity_trials) or not np.isfinite(new_batch.returns).all()):
+            self._prefix_sum = None
+            return
+        acc = getattr(self, "_prefix_sum", None)
+        if acc is None or len(acc) != old.batch.n_steps_total:
+            acc = have + np.log(old.n_trials)
+        try:
+            col = policy.prefix_log_likelihood(old.batch)
+            row = behaviour_prefix_log_likelihoods(new_batch, [self.policies[k] for k in used])
+        except (PolicyError, NotImplementedError):
+            self._prefix_sum = None
+            return
+        row += np.log(self.counts[used])[None, :]
+        acc = np.concatenate([np.logaddexp(acc, col), logsumexp_rows(row)])
+        out = acc - np.log(data.n_trials)
+        if not np.isfinite(out).all():
+            self._prefix_sum = None
+            return
+        self._prefix_sum = acc
+        _PREFIX_DENSITY[data] = out
 
 
 def _flat(data: ReplayData, sources: list[int]) -> bool:

@@ -28,13 +28,19 @@ def _store(tmp_path, env, env_id=LR):
     return Store.create(tmp_path / "s", store_info_for_env(env, env_id, {}, None))
 
 
-def test_incremental_cache_equals_a_full_recompute(tmp_path):
+def _three_trial_store(tmp_path, seed: int):
+    """A left-right store of one trial from each of three random tables: (env, store, rng, tables)."""
     env = make_env(LR)
     store = _store(tmp_path, env)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     pols = [TabularPolicy(rng.dirichlet([1, 1], size=2)) for _ in range(3)]
     for p in pols:
         store.append([run_trial(env, p, rng, seed=int(rng.integers(1e6)))], p)
+    return env, store, rng, pols
+
+
+def test_incremental_cache_equals_a_full_recompute(tmp_path):
+    env, store, rng, pols = _three_trial_store(tmp_path, 0)
     inc = IncrementalReplay(store.load())
     for k in range(6):
         p = pols[k % 2] if k < 3 else TabularPolicy(rng.dirichlet([1, 1], size=2))  # repeats and new ones
@@ -48,6 +54,27 @@ def test_incremental_cache_equals_a_full_recompute(tmp_path):
         np.testing.assert_allclose(np.sort(data.log_density), np.sort(fresh.log_density), rtol=1e-12)
         assert data.n_trials == fresh.n_trials == 4 + k
         del order
+
+
+def test_incremental_prefix_denominators_equal_a_full_recompute(tmp_path, monkeypatch):
+    """Above :data:`INCREMENTAL_PREFIX_ELEMENTS` the per-decision denominators log p̄_t(hⁱ)
+    grow a trial at a time; they equal :func:`compute_prefix_log_density` (up to rounding),
+    repeated and new behaviour policies alike."""
+    import isreplay.learn as L
+    from isreplay.per_decision import _PREFIX_DENSITY, compute_prefix_log_density, prefix_log_density
+
+    monkeypatch.setattr(L, "INCREMENTAL_PREFIX_ELEMENTS", 0)
+    env, store, rng, pols = _three_trial_store(tmp_path, 1)
+    data = store.load()
+    prefix_log_density(data)
+    inc = IncrementalReplay(data)
+    for k in range(6):
+        p = pols[k % 2] if k < 3 else TabularPolicy(rng.dirichlet([1, 1], size=2))
+        t = run_trial(env, p, rng, seed=k)
+        data = inc.add(t, p, policy_id_for(p.to_spec()))
+        grown = _PREFIX_DENSITY.get(data)
+        assert grown is not None  # grown, not left to a recompute
+        np.testing.assert_allclose(grown, compute_prefix_log_density(data), rtol=1e-12, atol=1e-12)
 
 
 def test_greedy_normalized_reaches_95_percent_of_the_optimum_within_10_trials():
