@@ -74,6 +74,9 @@ class IncrementalReplay:
         n_spec = int(self.counts.sum())
         ld = data.log_density
         self.log_sum = np.where(data.propensity_trials, ld, ld + (np.log(n_spec) if n_spec else 0.0))
+        #: unnormalised per-step log-sums of the per-decision denominators, while they are
+        #: grown a trial at a time (:meth:`_grow_prefix_density`); ``None`` otherwise
+        self._prefix_sum: np.ndarray | None = None
 
     @property
     def n_spec(self) -> int:
@@ -136,7 +139,7 @@ class IncrementalReplay:
                 or np.any(data.propensity_trials) or not np.isfinite(new_batch.returns).all()):
             self._prefix_sum = None
             return
-        acc = getattr(self, "_prefix_sum", None)
+        acc = self._prefix_sum
         if acc is None or len(acc) != old.batch.n_steps_total:
             acc = have + np.log(old.n_trials)
         try:

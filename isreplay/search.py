@@ -24,6 +24,7 @@ import math
 import warnings
 import weakref
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Callable, Sequence
 
 import numpy as np
@@ -640,12 +641,7 @@ class EstimateObjective:
         batch = self.data.batch
         density = prefix_log_density(self.data)
         log_w = pol.prefix_log_likelihood(batch) - density
-        kept = self.__dict__.get("_step_rewards")  # the same for every θ on this batch and source
-        if kept is not None and kept[0] is batch and kept[1] == self.source:
-            rewards = kept[2]
-        else:
-            rewards = np.asarray(batch.rewards[:, self.source], dtype=float)
-            self.__dict__["_step_rewards"] = (batch, self.source, rewards)
+        rewards = self._step_rewards
         f, ssq, log_d1 = _per_decision_value_parts(log_w, rewards, batch.offsets, self.theta_max is not None)
         if not np.isfinite(f) or (self.theta_max is not None and ssq > self.theta_max):
             return -math.inf, None
@@ -662,6 +658,11 @@ class EstimateObjective:
         if pen is not None:
             coef = coef - pen[1]
         return f, prefix_weighted_grad(pol, self.data, coef)
+
+    @cached_property
+    def _step_rewards(self) -> np.ndarray:
+        """``[N]`` the maximised source's per-step rewards (the same for every θ)."""
+        return np.asarray(self.data.batch.rewards[:, self.source], dtype=float)
 
     def _sigma(self) -> float:
         r = self.data.batch.returns[:, self.source]
