@@ -39,6 +39,8 @@ BEST_2_STATE = -1.757
 
 CONFIGS: dict[str, dict] = {
     "defaults": {},
+    "theta-0.03": {"theta": 0.03},
+    "theta-0.05": {"theta": 0.05},
     "theta-0.1": {"theta": 0.1},
     "theta-0.3": {"theta": 0.3},
     "pessimism-0.5": {"pessimism": 0.5},
