@@ -1,0 +1,146 @@
+"""Issue 16, fig 5.5: which start leads exact ascent of the table policy to the best threshold?
+
+The must-show asks the table on the clipped imbalance, learned at noise 0.2 and 1.0, to
+earn within 2 of the best threshold policy. This script asks the question without any
+estimation noise: from each start, projected gradient ascent on the *exact* expected
+profit (``isreplay.worlds.market_exact``; gradient by forward differences of the chain,
+Adam on the logits of each row, every probability kept ≥ the search's floor 1e-3 by
+p = (1 − 3·floor)·softmax + floor) until the profit gains less than 1e-3 over 5 steps, or for 150 steps.
+
+Starts: tables that hold with probability h and move either way with (1 − h)/2, for
+h = 1/3 (the CLI's uniform start), 0.5, 0.7, 0.9, and ``hold`` (h = 0.995: each move at
+0.0035, next to the start of ``fig5_5_learned.py``, which moves only at the floor 0.001,
+where the floored softmax has no gradient).
+
+Printed: per noise and start, the start's exact profit and standard deviation of a day,
+where ascent ends (exact profit and the table's most likely action per imbalance,
+L / H / R for lower / hold / raise, imbalance −3 … 3), the threshold it equals if any,
+and the gap to the best threshold. Saved: ``fig5_5_basins.json`` under ``--out``.
+The default ten runs took 26 minutes on one core (1–3 minutes a run).
+
+    python benchmarks/fig5_5_basins.py                    # noise 0.2 and 1.0, five starts
+    python benchmarks/fig5_5_basins.py --noises 0.2 --starts 0.333 hold --workers 1
+    python benchmarks/fig5_5_basins.py --quick            # noise 0.2, the uniform start, 10 steps
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _harness as H  # noqa: E402
+import fig5_common as C  # noqa: E402
+
+FLOOR = 1e-3
+STARTS = ("0.333", "0.5", "0.7", "0.9", "hold")
+LR = 0.3
+MAX_STEPS = 150
+TOL = 1e-3
+FD_STEP = 1e-4
+CHAIN_TOL = 1e-4
+#: ``hold``: each move at (1 − 3·floor)·(1 − h)/2 + floor = 0.0035, next to fig5_5_learned.py's hold start.
+HOLD_H = 0.995
+
+
+def _probs(logits: np.ndarray) -> np.ndarray:
+    e = np.exp(logits - logits.max(axis=1, keepdims=True))
+    return (1 - 3 * FLOOR) * e / e.sum(axis=1, keepdims=True) + FLOOR
+
+
+def _start_logits(start: str) -> np.ndarray:
+    # the hold start itself sits on the floor, where the softmax has no gradient: start next to it
+    h = HOLD_H if start == "hold" else float(start)
+    return np.tile(np.log([(1 - h) / 2, h, (1 - h) / 2]), (7, 1))
+
+
+def _rows_label(p: np.ndarray) -> str:
+    return " ".join("LHR"[a] for a in p.argmax(axis=1))
+
+
+def ascend(noise: float, start: str, max_steps: int = MAX_STEPS) -> dict:
+    from isreplay.policies import TabularPolicy
+    from isreplay.worlds.market import threshold_policy
+    from isreplay.worlds.market_exact import market_exact
+
+    def f(logits):
+        return market_exact(TabularPolicy(_probs(logits)), noise, tol=CHAIN_TOL).profit
+
+    t0 = time.time()
+    x = _start_logits(start)
+    first = market_exact(TabularPolicy(_probs(x)), noise)
+    m, v = np.zeros_like(x), np.zeros_like(x)
+    values = []
+    for it in range(max_steps):
+        f0 = f(x)
+        values.append(f0)
+        if len(values) > 5 and values[-1] - values[-6] < TOL:
+            break
+        g = np.zeros_like(x)
+        for i in range(x.shape[0]):
+            for j in range(x.shape[1]):
+                y = x.copy()
+                y[i, j] += FD_STEP
+                g[i, j] = (f(y) - f0) / FD_STEP
+        m, v = 0.9 * m + 0.1 * g, 0.999 * v + 0.001 * g * g
+        x = x + LR * (m / (1 - 0.9 ** (it + 1))) / (np.sqrt(v / (1 - 0.999 ** (it + 1))) + 1e-8)
+    p = _probs(x)
+    end = market_exact(TabularPolicy(p), noise)
+    label = _rows_label(p)
+    equals = next((f"k={k}" for k in (1, 2, 3)
+                   if _rows_label(np.asarray(threshold_policy(k).params, dtype=float).reshape(7, 3)) == label), None)
+    return {"noise": noise, "start": start, "start_profit": first.profit, "start_std": first.std,
+            "end_profit": end.profit, "end_table": label, "equals": equals, "steps": len(values),
+            "max_prob_min": float(p.max(axis=1).min()), "seconds": time.time() - t0}
+
+
+def _job(args):
+    return ascend(*args)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default=str(Path(__file__).resolve().parent / "out"))
+    p.add_argument("--noises", type=float, nargs="+", default=[0.2, 1.0])
+    p.add_argument("--starts", nargs="+", default=list(STARTS),
+                   help="hold probabilities h in (0, 1), or 'hold' (default: %(default)s)")
+    p.add_argument("--max-steps", type=int, default=MAX_STEPS, help="ascent steps at most (default %(default)s)")
+    p.add_argument("--quick", action="store_true", help="noise 0.2, the uniform start, 10 steps")
+    p.add_argument("--workers", type=int, default=C.MAX_WORKERS)
+    a = p.parse_args(argv)
+    for s in a.starts:
+        if s != "hold" and not 0 < float(s) < 1:
+            p.error(f"--starts: {s!r} is neither 'hold' nor a probability in (0, 1)")
+    if a.quick:
+        a.noises, a.starts, a.max_steps = [0.2], ["0.333"], 10
+    t0 = time.time()
+    jobs = [(n, s, a.max_steps) for n in a.noises for s in a.starts]
+    workers = max(1, min(a.workers, C.MAX_WORKERS, len(jobs)))
+    if workers == 1:
+        runs = list(map(_job, jobs))
+    else:
+        with ProcessPoolExecutor(workers) as pool:
+            runs = list(pool.map(_job, jobs))
+    best = C.best_thresholds(a.noises)
+    rows = []
+    for r in runs:
+        k, b = best[r["noise"]]
+        r["best_threshold"], r["best_profit"], r["gap"] = k, b, b - r["end_profit"]
+        rows.append([f"{r['noise']:g}", r["start"], f"{r['start_profit']:.1f} (sd {r['start_std']:.0f})",
+                     f"{r['end_profit']:.2f}", r["end_table"], r["equals"] or "-", f"{k} {b:.2f}",
+                     f"{r['gap']:.2f}", str(r["steps"])])
+    H.print_table(["noise", "start h", "start profit", "ascent ends", "table (imbalance -3..3)", "equals",
+                   "best threshold", "gap", "steps"], rows,
+                  title="Market-v0 table: projected exact gradient ascent from each start (floor 1e-3)")
+    path = H.write_json({"runs": runs, "floor": FLOOR, "lr": LR, "tol": TOL}, Path(a.out) / "fig5_5_basins.json")
+    print(f"wrote {path}; {time.time() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
