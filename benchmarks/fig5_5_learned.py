@@ -20,7 +20,9 @@ which ``fig5_6_transfer.py --from`` reuses) under ``--out``.
 
 The first policy (``--init``): by default one that holds its quote and moves it only
 with the search's floor probability (``fig5_common.hold_start``; the thesis does not say
-what its runs started from). The CLI's own start (``--init cli``: a uniform table or
+what its runs started from). At noise 0.2 exact gradient ascent from this start ends at
+the k = 2 table, 4.0 below the best threshold, while from the uniform start it ends at
+k = 1 (``fig5_5_basins.py``). The CLI's own start (``--init cli``: a uniform table or
 Boltzmann policy, a random controller) loses about 260 a day at noise 0.2 with a
 standard deviation near 190, and from there the θ-limited search barely moves in 1,500
 trials (measured: the table's exact profit −276 → −249 in 400 trials while its
