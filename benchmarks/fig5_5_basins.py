@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -120,17 +119,11 @@ def main(argv=None) -> int:
         a.noises, a.starts, a.max_steps = [0.2], ["0.333"], 10
     t0 = time.time()
     jobs = [(n, s, a.max_steps) for n in a.noises for s in a.starts]
-    workers = max(1, min(a.workers, C.MAX_WORKERS, len(jobs)))
-    if workers == 1:
-        runs = list(map(_job, jobs))
-    else:
-        with ProcessPoolExecutor(workers) as pool:
-            runs = list(pool.map(_job, jobs))
-    best = C.best_thresholds(a.noises)
+    runs = C.run_all(jobs, a.workers, fn=_job)
+    C.add_gaps(runs, "end_profit")
     rows = []
     for r in runs:
-        k, b = best[r["noise"]]
-        r["best_threshold"], r["best_profit"], r["gap"] = k, b, b - r["end_profit"]
+        k, b = r["best_threshold"], r["best_profit"]
         rows.append([f"{r['noise']:g}", r["start"], f"{r['start_profit']:.1f} (sd {r['start_std']:.0f})",
                      f"{r['end_profit']:.2f}", r["end_table"], r["equals"] or "-", f"{k} {b:.2f}",
                      f"{r['gap']:.2f}", str(r["steps"])])

@@ -34,7 +34,6 @@ import sys
 import tempfile
 import time
 import warnings
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -152,17 +151,11 @@ def main(argv=None) -> int:
         p.error("--trials and --batch must be at least 1 and --radius positive")
     t0 = time.time()
     jobs = [(n, s, a.trials, a.batch, a.radius) for n in a.noises for s in a.seeds]
-    workers = max(1, min(a.workers, C.MAX_WORKERS, len(jobs)))
-    if workers == 1:
-        runs = list(map(_job, jobs))
-    else:
-        with ProcessPoolExecutor(workers) as pool:
-            runs = list(pool.map(_job, jobs))
-    best = C.best_thresholds(a.noises)
+    runs = C.run_all(jobs, a.workers, fn=_job)
+    C.add_gaps(runs, "exact")
     rows = []
     for r in runs:
-        k, b = best[r["noise"]]
-        r["best_threshold"], r["best_profit"], r["gap"] = k, b, b - r["exact"]
+        k, b = r["best_threshold"], r["best_profit"]
         rows.append([f"{r['noise']:g}", str(r["seed"]), f"{r['estimate']:.2f}", f"{r['exact']:.2f}", r["table"],
                      f"{k} {b:.2f}", f"{r['gap']:.2f}", f"{r['seconds']:.0f}"])
     H.print_table(["noise", "seed", "estimate", "exact", "table (imbalance -3..3)", "best threshold", "gap", "s"],

@@ -214,6 +214,15 @@ def best_thresholds(noises: Sequence[float]) -> dict[float, tuple[str, float]]:
     return out
 
 
+def add_gaps(runs: Sequence[dict], value: str) -> None:
+    """Give each run (a dict with ``noise`` and the exact profit under ``value``) its noise's
+    best threshold (``best_threshold``, ``best_profit``) and its ``gap`` below it."""
+    best = best_thresholds(sorted({r["noise"] for r in runs}))
+    for r in runs:
+        r["best_threshold"], r["best_profit"] = best[r["noise"]]
+        r["gap"] = r["best_profit"] - r[value]
+
+
 def policy_of(spec: dict | str) -> Any:
     """A policy from its spec, or from the spec's JSON text (full precision, as
     :func:`run_record` keeps it). A spec whose numbers were rounded (the benchmarks'
