@@ -11,8 +11,9 @@ Exact gradient ascent from the uniform start ends at the best threshold k = 1 at
       run B trials of the current table and keep them all;
       climb the normalised mixture estimate (eq. 2.2, every batch's table in the
       mixture denominator) by normalised gradient steps on the rows' logits, within a
-      ball of radius r (Frobenius norm of the logit change) around the current table,
-      stopping when a step does not raise the estimate.
+      ball of radius r·√(D/(D + k)) (Frobenius norm of the logit change; k the tables run
+      so far, D = 50 by default) around the current table, stopping when a step does not
+      raise the estimate.
 
 Probabilities are (1 − 3·floor)·softmax + floor, floor 1e-3 (the search's floor). The
 estimate is computed here from each trial's (observation, action) counts and checked,
@@ -22,9 +23,10 @@ same trials (they must agree to 1e-9). Each final table is judged exactly
 table of exact profits and gaps, and how many are within 2 (issue 16's must-show).
 Saved: ``fig5_5_trust_region.json`` under ``--out``.
 
-    python benchmarks/fig5_5_trust_region.py              # noise 0.2 and 1.0, seeds 0-4, 3,000 trials
+    python benchmarks/fig5_5_trust_region.py              # noise 0.2 and 1.0, seeds 0-4, 4,000 trials
     python benchmarks/fig5_5_trust_region.py --quick      # noise 0.2, seed 0, 200 trials
-    python benchmarks/fig5_5_trust_region.py --noises 1.0 --radius 0.1 --trials 5000
+    python benchmarks/fig5_5_trust_region.py --noises 1.0 --trials 8000
+    python benchmarks/fig5_5_trust_region.py --radius 0.15 --decay 0 --trials 3000   # a constant radius
 """
 
 from __future__ import annotations
@@ -61,7 +63,7 @@ def _counts(trial) -> np.ndarray:
     return c
 
 
-def learn(noise: float, seed: int, n_trials: int, batch: int, radius: float) -> dict:
+def learn(noise: float, seed: int, n_trials: int, batch: int, radius: float, decay: float | None) -> dict:
     from isreplay.api import store_info_for_env
     from isreplay.estimators import MixtureEstimator
     from isreplay.policies import TabularPolicy
@@ -101,6 +103,7 @@ def learn(noise: float, seed: int, n_trials: int, batch: int, radius: float) -> 
             return float(w @ r), w
 
         start, x = logits.copy(), logits.copy()
+        rad = radius if decay is None else radius * (decay / (decay + k)) ** 0.5  # k tables run so far
         value, w = estimate(x)
         for _ in range(INNER_STEPS):
             q = _probs(x)
@@ -110,8 +113,8 @@ def learn(noise: float, seed: int, n_trials: int, batch: int, radius: float) -> 
             g = (1 - N_ACT * FLOOR) * (a - soft * a.sum(axis=1, keepdims=True))
             nxt = x + STEP * g / (np.linalg.norm(g) + 1e-12)
             d = nxt - start
-            if np.linalg.norm(d) > radius:
-                nxt = start + d * radius / np.linalg.norm(d)
+            if np.linalg.norm(d) > rad:
+                nxt = start + d * rad / np.linalg.norm(d)
             v2, w2 = estimate(nxt)
             if v2 <= value:
                 break
@@ -138,19 +141,21 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--noises", type=float, nargs="+", default=[0.2, 1.0])
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    p.add_argument("--trials", type=int, default=3000)
+    p.add_argument("--trials", type=int, default=4000)
     p.add_argument("--batch", type=int, default=20, help="trials run per table (default %(default)s)")
-    p.add_argument("--radius", type=float, default=0.15, help="trust-region radius in logits (default %(default)s)")
+    p.add_argument("--radius", type=float, default=0.3, help="trust-region radius in logits (default %(default)s)")
+    p.add_argument("--decay", type=float, default=50.0,
+                   help="the radius after k tables is radius·√(D/(D + k)) (default %(default)s); 0: constant")
     p.add_argument("--quick", action="store_true", help="noise 0.2, seed 0, 200 trials")
     p.add_argument("--workers", type=int, default=C.MAX_WORKERS)
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "out"))
     a = p.parse_args(argv)
     if a.quick:
         a.noises, a.seeds, a.trials = [0.2], [0], 200
-    if a.trials < 1 or a.batch < 1 or not a.radius > 0:
-        p.error("--trials and --batch must be at least 1 and --radius positive")
+    if a.trials < 1 or a.batch < 1 or not a.radius > 0 or not a.decay >= 0:
+        p.error("--trials and --batch must be at least 1, --radius positive and --decay at least 0")
     t0 = time.time()
-    jobs = [(n, s, a.trials, a.batch, a.radius) for n in a.noises for s in a.seeds]
+    jobs = [(n, s, a.trials, a.batch, a.radius, a.decay or None) for n in a.noises for s in a.seeds]
     runs = C.run_all(jobs, a.workers, fn=_job)
     C.add_gaps(runs, "exact")
     rows = []
@@ -160,12 +165,12 @@ def main(argv=None) -> int:
                      f"{k} {b:.2f}", f"{r['gap']:.2f}", f"{r['seconds']:.0f}"])
     H.print_table(["noise", "seed", "estimate", "exact", "table (imbalance -3..3)", "best threshold", "gap", "s"],
                   rows, title=f"Market-v0 table, trust-region ascent on eq. 2.2 ({a.trials} trials, batch {a.batch}, "
-                              f"radius {a.radius})")
+                              f"radius {a.radius}, decay {a.decay:g})")
     for n in a.noises:
         got = [r for r in runs if r["noise"] == n]
         print(f"noise {n:g}: within {MUST_SHOW_GAP:g} of the best threshold on "
               f"{sum(r['gap'] <= MUST_SHOW_GAP for r in got)}/{len(got)} seeds")
-    path = H.write_json({"runs": runs, "batch": a.batch, "radius": a.radius, "trials": a.trials},
+    path = H.write_json({"runs": runs, "batch": a.batch, "radius": a.radius, "decay": a.decay, "trials": a.trials},
                         Path(a.out) / "fig5_5_trust_region.json")
     print(f"wrote {path}; {time.time() - t0:.0f} s")
     return 0
