@@ -20,7 +20,7 @@ The default ten runs took 26 minutes on one core (1–3 minutes a run).
 
     python benchmarks/fig5_5_basins.py                    # noise 0.2 and 1.0, five starts
     python benchmarks/fig5_5_basins.py --noises 0.2 --starts 0.333 hold --workers 1
-    python benchmarks/fig5_5_basins.py --quick            # noise 0.2, the uniform start, 10 steps
+    python benchmarks/fig5_5_basins.py --quick            # noise 0.2, the uniform start, 5 steps
 """
 
 from __future__ import annotations
@@ -109,14 +109,14 @@ def main(argv=None) -> int:
     p.add_argument("--starts", nargs="+", default=list(STARTS),
                    help="hold probabilities h in (0, 1), or 'hold' (default: %(default)s)")
     p.add_argument("--max-steps", type=int, default=MAX_STEPS, help="ascent steps at most (default %(default)s)")
-    p.add_argument("--quick", action="store_true", help="noise 0.2, the uniform start, 10 steps")
+    p.add_argument("--quick", action="store_true", help="noise 0.2, the uniform start, 5 steps")
     p.add_argument("--workers", type=int, default=C.MAX_WORKERS)
     a = p.parse_args(argv)
     for s in a.starts:
         if s != "hold" and not 0 < float(s) < 1:
             p.error(f"--starts: {s!r} is neither 'hold' nor a probability in (0, 1)")
     if a.quick:
-        a.noises, a.starts, a.max_steps = [0.2], ["0.333"], 10
+        a.noises, a.starts, a.max_steps = [0.2], ["0.333"], 5
     t0 = time.time()
     jobs = [(n, s, a.max_steps) for n in a.noises for s in a.starts]
     runs = C.run_all(jobs, a.workers, fn=_job)
