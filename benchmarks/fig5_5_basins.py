@@ -48,18 +48,13 @@ HOLD_H = 0.995
 
 
 def _probs(logits: np.ndarray) -> np.ndarray:
-    e = np.exp(logits - logits.max(axis=1, keepdims=True))
-    return (1 - 3 * FLOOR) * e / e.sum(axis=1, keepdims=True) + FLOOR
+    return C.floored_softmax(logits, FLOOR)
 
 
 def _start_logits(start: str) -> np.ndarray:
     # the hold start itself sits on the floor, where the softmax has no gradient: start next to it
     h = HOLD_H if start == "hold" else float(start)
     return np.tile(np.log([(1 - h) / 2, h, (1 - h) / 2]), (7, 1))
-
-
-def _rows_label(p: np.ndarray) -> str:
-    return " ".join("LHR"[a] for a in p.argmax(axis=1))
 
 
 def ascend(noise: float, start: str, max_steps: int = MAX_STEPS) -> dict:
@@ -90,9 +85,8 @@ def ascend(noise: float, start: str, max_steps: int = MAX_STEPS) -> dict:
         x = x + LR * (m / (1 - 0.9 ** (it + 1))) / (np.sqrt(v / (1 - 0.999 ** (it + 1))) + 1e-8)
     p = _probs(x)
     end = market_exact(TabularPolicy(p), noise)
-    label = _rows_label(p)
-    equals = next((f"k={k}" for k in (1, 2, 3)
-                   if _rows_label(np.asarray(threshold_policy(k).params, dtype=float).reshape(7, 3)) == label), None)
+    label = C.table_label(p)
+    equals = next((f"k={k}" for k in (1, 2, 3) if C.table_label(threshold_policy(k).params) == label), None)
     return {"noise": noise, "start": start, "start_profit": first.profit, "start_std": first.std,
             "end_profit": end.profit, "end_table": label, "equals": equals, "steps": len(values),
             "max_prob_min": float(p.max(axis=1).min()), "seconds": time.time() - t0}
@@ -113,8 +107,14 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=C.MAX_WORKERS)
     a = p.parse_args(argv)
     for s in a.starts:
-        if s != "hold" and not 0 < float(s) < 1:
+        try:
+            ok = s == "hold" or 0 < float(s) < 1
+        except ValueError:
+            ok = False
+        if not ok:
             p.error(f"--starts: {s!r} is neither 'hold' nor a probability in (0, 1)")
+    if any(not n >= 0 for n in a.noises) or a.max_steps < 1:
+        p.error("--noises must be at least 0 and --max-steps at least 1")
     if a.quick:
         a.noises, a.starts, a.max_steps = [0.2], ["0.333"], 5
     t0 = time.time()

@@ -53,8 +53,7 @@ INNER_STEPS, STEP = 30, 0.1
 
 
 def _probs(logits: np.ndarray) -> np.ndarray:
-    e = np.exp(logits - logits.max(axis=1, keepdims=True))
-    return (1 - N_ACT * FLOOR) * e / e.sum(axis=1, keepdims=True) + FLOOR
+    return C.floored_softmax(logits, FLOOR)
 
 
 def _counts(trial) -> np.ndarray:
@@ -129,7 +128,7 @@ def learn(noise: float, seed: int, n_trials: int, batch: int, radius: float, dec
         raise AssertionError(f"the script's eq. 2.2 ({mine}) differs from MixtureEstimator's ({lib})")
     exact = market_exact(final, noise).profit
     return {"noise": noise, "seed": seed, "trials": len(returns), "estimate": lib, "exact": exact,
-            "table": " ".join("LHR"[a] for a in final.params.reshape(N_OBS, N_ACT).argmax(axis=1)),
+            "table": C.table_label(final.params),
             "probs": np.asarray(final.params).reshape(N_OBS, N_ACT).tolist(), "seconds": time.time() - t0}
 
 
@@ -154,6 +153,8 @@ def main(argv=None) -> int:
         a.noises, a.seeds, a.trials = [0.2], [0], 200
     if a.trials < 1 or a.batch < 1 or not a.radius > 0 or not a.decay >= 0:
         p.error("--trials and --batch must be at least 1, --radius positive and --decay at least 0")
+    if any(not n >= 0 for n in a.noises) or any(s < 0 for s in a.seeds):
+        p.error("--noises and --seeds must be at least 0")
     t0 = time.time()
     jobs = [(n, s, a.trials, a.batch, a.radius, a.decay or None) for n in a.noises for s in a.seeds]
     runs = C.run_all(jobs, a.workers, fn=_job)

@@ -214,6 +214,18 @@ def best_thresholds(noises: Sequence[float]) -> dict[float, tuple[str, float]]:
     return out
 
 
+def floored_softmax(logits: np.ndarray, floor: float = 1e-3) -> np.ndarray:
+    """Each row of ``logits`` [X, A] as a distribution (1 − A·floor)·softmax + floor: every
+    probability at least ``floor`` (the search's floor by default) and smooth in the logits."""
+    e = np.exp(logits - logits.max(axis=1, keepdims=True))
+    return (1 - logits.shape[1] * floor) * e / e.sum(axis=1, keepdims=True) + floor
+
+
+def table_label(probs: np.ndarray) -> str:
+    """A market table's most likely action per imbalance −3 … 3: L / H / R (lower, hold, raise)."""
+    return " ".join("LHR"[a] for a in np.asarray(probs).reshape(-1, 3).argmax(axis=1))
+
+
 def add_gaps(runs: Sequence[dict], value: str) -> None:
     """Give each run (a dict with ``noise`` and the exact profit under ``value``) its noise's
     best threshold (``best_threshold``, ``best_profit``) and its ``gap`` below it."""
