@@ -16,6 +16,7 @@ import numpy as np
 
 from isreplay.errors import PolicyError, WorldError
 from isreplay.policies import TabularPolicy
+from isreplay.simulate import world_seed
 
 
 @dataclass
@@ -67,9 +68,10 @@ def q_learning(
 
     Q starts at 0. Each step takes a uniformly random action with probability
     ``epsilon``, else a greedy one (ties broken uniformly at random), and applies
-    :func:`q_update`. Episode k starts with ``env.reset(seed=seed)`` for k = 0 and
-    ``env.reset()`` after, so a seeded run is reproducible; the exploration draws come
-    from ``numpy.random.default_rng(seed)``.
+    :func:`q_update`. Episode k starts with ``env.reset(seed=world_seed(seed))`` for k = 0
+    and ``env.reset()`` after, so a seeded run is reproducible; the exploration draws come
+    from ``numpy.random.default_rng(seed)``, a stream apart from the world's
+    (:func:`isreplay.simulate.world_seed`).
     """
     if isinstance(n_episodes, bool) or not isinstance(n_episodes, (int, np.integer)) or n_episodes < 0:
         raise PolicyError(f"Expect `n_episodes` to be a non-negative integer, actually: {n_episodes!r}")
@@ -83,7 +85,7 @@ def q_learning(
     result = QLearningResult(q)
     wanted = set(int(c) for c in checkpoints)
     for k in range(n_episodes):
-        x, _ = env.reset(seed=seed) if k == 0 else env.reset()
+        x, _ = env.reset(seed=None if seed is None else world_seed(seed)) if k == 0 else env.reset()
         x, total, done = int(x), 0.0, False
         while not done:
             if rng.random() < epsilon:

@@ -16,12 +16,35 @@ from isreplay.policies import Policy
 from isreplay.worlds.model import FiniteModel
 
 
+#: Tag of the worlds' random streams (:func:`world_seed`).
+WORLD_STREAM = 0x776F726C64
+
+
+def world_seed(seed: int) -> int:
+    """The seed ``env.reset`` gets for the trial seeded with ``seed`` (and the store's
+    ``seed`` column keeps): a 63-bit integer drawn from ``SeedSequence([seed,
+    WORLD_STREAM])``, so the world's stream is never a policy's. Gymnasium seeds
+    ``env.np_random`` with ``SeedSequence(seed)``, the stream of
+    ``numpy.random.default_rng(seed)``; the learning loop's policy draws from
+    ``default_rng(s)`` for the trial seeded ``s`` (and a seeded run's from
+    ``default_rng(seed)``), so resetting the world with ``s`` itself handed the policy the
+    world's own uniforms: each action was a function of the hidden draw behind the
+    observation, and importance sampling, which assumes π(a | history), was silently
+    wrong (a uniform tiger policy run that way averaged −432 over 20,000 trials; its true
+    value is −303)."""
+    state = np.random.SeedSequence([int(seed), WORLD_STREAM]).generate_state(1, np.uint64)
+    return int(state[0]) >> 1
+
+
 def run_trial(env, policy: Policy, rng: np.random.Generator, seed: int | None = None, max_steps: int = 1_000_000) -> Trial:
-    """One trial: reset ``env`` (with ``seed``), act with ``policy`` until the episode ends.
+    """One trial: reset ``env`` (with :func:`world_seed` of ``seed``, kept as the trial's
+    seed: ``env.reset(seed=trial.seed)`` replays its world), act with ``policy`` until the
+    episode ends. ``rng`` is the policy's.
 
     Vector rewards (MO-Gymnasium convention) are kept per source; a scalar reward
     becomes a one-source vector.
     """
+    seed = None if seed is None else world_seed(seed)
     obs, _ = env.reset(seed=seed)
     state = policy.initial_state(rng)
     observations, actions, rewards = [], [], []
@@ -66,7 +89,7 @@ def run_trials(
     seed: int | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> list[Trial]:
-    """``n_trials`` trials; trial ``i`` resets the env with seed ``seed + i`` (if seeded).
+    """``n_trials`` trials; trial ``i`` resets the env with ``world_seed(seed + i)`` (if seeded).
 
     The policy's own randomness comes from a generator seeded with ``seed``, so a
     seeded run is reproducible.
@@ -389,7 +412,8 @@ def toytext_trials(table: ToyTextTable, horizon: int, sampler: ActionSampler, u_
 
 def _env_uniforms(seeds: list[int] | None, n: int, k: int, rng: np.random.Generator) -> np.ndarray | None:
     """``[n, k]`` uniforms: row i from a generator seeded with ``seeds[i]`` (what
-    ``env.reset(seed=seeds[i])`` gives the world), or from ``rng`` when unseeded."""
+    ``env.reset(seed=seeds[i])`` gives the world; in a seeded run, :func:`world_seed` values),
+    or from ``rng`` when unseeded."""
     if k == 0:
         return None
     if seeds is None:
@@ -510,7 +534,7 @@ def iter_trial_batches(
     :attr:`VectorRollout.trials_per_file`, as ``(batch, seeds)``.
 
     Trial k of the run (k from 0) is the trial :func:`iter_trials` gives: its world is
-    seeded with ``seed + k``, and the policy draws from a generator seeded with
+    seeded with ``world_seed(seed + k)`` (the seeds yielded), and the policy draws from a generator seeded with
     ``seed + g`` for the first trial g of its group of :data:`TRIAL_GROUP` trials,
     trial after trial. Unseeded, all draws come from one fresh generator.
     """
@@ -526,7 +550,7 @@ def iter_trial_batches(
                 np.random.default_rng(seed + g).random((min(TRIAL_GROUP, start + n - g), d))
                 for g in range(start, start + n, TRIAL_GROUP)
             ])
-            seeds = list(range(seed + start, seed + start + n))
+            seeds = [world_seed(s) for s in range(seed + start, seed + start + n)]
         yield rollout.trials(n, u_policy, seeds, rng), seeds
         if progress is not None:
             progress(start + n)

@@ -175,7 +175,8 @@ def test_vectorised_store_validates_and_its_files_are_large(tmp_path, capsys, mo
     assert out.splitlines()[0].endswith("(vectorized-finite)")
     sizes = sorted(pq.read_metadata(p).num_rows for p in (tmp_path / "s" / "trials").glob("*.parquet"))
     assert sizes == [1_000, 4_000, 4_000]
-    assert sorted(_seeds(tmp_path / "s")) == list(range(4, 9_004))
+    # each trial keeps the seed its world was reset with (simulate.world_seed of 4 + k)
+    assert sorted(_seeds(tmp_path / "s")) == sorted(simulate.world_seed(k) for k in range(4, 9_004))
     code, out, err = run(capsys, "validate", tmp_path / "s")
     assert code in (0, None) and "valid" in out, err
 

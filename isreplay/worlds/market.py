@@ -512,8 +512,10 @@ def episode_trace(env: gymnasium.Env, policy: Any, seed: int | None = None,
     (thesis fig 5.4): ``[T]`` arrays of the hidden ``true_price`` after each step's event,
     the ``bid`` and ``ask`` that event faced (the quote, in the basic model) and the
     ``net_worth`` after it, and the day's ``profit``."""
+    from isreplay.simulate import world_seed  # the world's stream, apart from the policy's
+
     rng = np.random.default_rng(seed) if rng is None else rng
-    obs, info = env.reset(seed=seed)
+    obs, info = env.reset(seed=None if seed is None else world_seed(seed))
     rows = [info]
     state = policy.initial_state(rng)
     profit = 0.0
