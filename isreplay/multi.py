@@ -531,6 +531,13 @@ def min_norm_direction(grads: np.ndarray) -> np.ndarray:
     return best if best is not None else np.zeros(grads.shape[1])
 
 
+#: Largest step of the joint climb (fig 4.1's η). 0.5 overshot into the corner of the
+#: floor on a covered cooperate store (tests/test_multi.py's, seed 2): the climb stalled at
+#: the 0.5/0.5 mixture's (13.9, 14.0) where the cooperative direction gains 0.03 per unit
+#: step; with 0.1, 6 of 6 such stores reach ≥ 18 on both sources.
+JOINT_ETA = 0.1
+
+
 def joint_maximize(
     data: ReplayData,
     template: Policy,
@@ -541,7 +548,7 @@ def joint_maximize(
     normalized: bool = True,
     theta_max: float | None = None,
     floor: float = DEFAULT_FLOOR,
-    eta: float = 0.5,
+    eta: float = JOINT_ETA,
     eta_min: float = 1e-4,
     max_steps: int = 500,
     grow: float = 2.0,
@@ -628,6 +635,8 @@ def joint_maximize(
             break
         steps += 1
         eta = min(eta * grow, eta_max)
+    else:
+        message = f"stopped after max_steps = {max_steps} climb steps"
     best = mix.with_params(phi)
     est = MixtureEstimator(normalized).estimate(best, data)
     details = {"alpha": alpha.tolist(), "beta": beta.tolist(), "climb_steps": steps, "evaluations": n_eval,
