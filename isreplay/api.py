@@ -798,6 +798,9 @@ def learn_in_env(
     explore_floor: float | None = None,
     pessimism: float | None = None,
     constraint_pessimism: float | None = None,
+    trust_radius: float | None = None,
+    trust_decay: float | None = None,
+    batch: int = 1,
 ):
     """The live loop: optimise on the store, run one trial, append, repeat (``isreplay learn``).
 
@@ -820,10 +823,13 @@ def learn_in_env(
     the greedy search's relative stopping tolerance (default
     :data:`isreplay.search.SEARCH_FTOL`). ``explore_floor`` and ``pessimism``: one-source
     greedy learning only, see :func:`isreplay.learn.learn` (``explore_floor``,
-    ``search_pessimism``); off by default.
+    ``search_pessimism``); off by default. ``trust_radius`` and ``trust_decay`` (default
+    :data:`isreplay.learn.TRUST_DECAY`): one-source greedy learning only, the trust-region
+    search of :func:`isreplay.learn.learn`; ``batch``: trials run of each chosen policy
+    (importance-sampling learning, one source).
     """
-    from isreplay.learn import (JOINT_FLOOR, SEED_STRIDE, STALL_WINDOW, Phase, learn, learn_phased, reinforce,
-                                source_phase_trials, source_phases)
+    from isreplay.learn import (JOINT_FLOOR, SEED_STRIDE, STALL_WINDOW, TRUST_DECAY, Phase, learn, learn_phased,
+                                reinforce, source_phase_trials, source_phases)
     from isreplay.worlds import make_env
 
     check_seed(seed, n_trials, SEED_STRIDE)
@@ -858,14 +864,25 @@ def learn_in_env(
         raise PolicyError("--learner reinforce maximises one source; it takes no constraints or weights")
     if learner == "reinforce" and search_tol is not None:
         raise PolicyError("--learner reinforce does no policy search; it takes no --search-tol")
-    given = [name for name, v in (("--explore-floor", explore_floor), ("--pessimism", pessimism)) if v]
+    given = [name for name, v in (("--explore-floor", explore_floor), ("--pessimism", pessimism),
+                                  ("--trust-radius", trust_radius), ("--trust-decay", trust_decay is not None),
+                                  ("--batch", batch != 1)) if v]
     if given and (learner != "is" or not chooser.simple or explore != "greedy"):
-        raise PolicyError(f"{' and '.join(given)} apply to one-source greedy learning (no --learner reinforce, "
+        raise PolicyError(f"{' and '.join(given)} {'applies' if len(given) == 1 else 'apply'} to one-source greedy "
+                          "learning (no --learner reinforce, "
                           "--explore random, --constraint, --joint or --method)")
     if explore_floor and not (0 < explore_floor < 0.5):
         raise PolicyError(f"--explore-floor must lie in (0, 0.5), got {explore_floor}")
     if pessimism is not None and not (np.isfinite(pessimism) and pessimism >= 0):
         raise PolicyError(f"--pessimism must be a finite number ≥ 0, got {pessimism}")
+    if trust_radius is not None and not (np.isfinite(trust_radius) and trust_radius > 0):
+        raise PolicyError(f"--trust-radius must be a positive number, got {trust_radius}")
+    if trust_decay is not None and trust_radius is None:
+        raise PolicyError("--trust-decay shapes --trust-radius's shrink; give --trust-radius too")
+    if trust_decay is not None and not (np.isfinite(trust_decay) and trust_decay >= 0):
+        raise PolicyError(f"--trust-decay must be a finite number ≥ 0, got {trust_decay}")
+    if isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 1:
+        raise PolicyError(f"--batch must be a whole number ≥ 1, got {batch}")
     s = Store.create(store, info)  # every option is checked: only now is a store made
     _check_writable(s)
     source = chooser.source
@@ -878,7 +895,8 @@ def learn_in_env(
                        progress=progress, floor=chooser.floor, flat_sources=chooser.driving_sources,
                        stall_window=STALL_WINDOW if stall_window is None else stall_window,
                        search_tol=chooser.search_tol, explore_floor=explore_floor or None,
-                       search_pessimism=pessimism or 0.0)
+                       search_pessimism=pessimism or 0.0, batch=int(batch), trust_radius=trust_radius,
+                       trust_decay=TRUST_DECAY if trust_decay is None else trust_decay)
     else:
         if phased:
             per = phase_trials or source_phase_trials(n_trials, len(info.sources))

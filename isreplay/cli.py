@@ -698,6 +698,9 @@ def learn(
     explore_floor: Annotated[Optional[float], typer.Option("--explore-floor", min=0.0, max=0.5, help="One-source greedy learning: run the greedy policy mixed with the uniform one so that each of its probabilities is at least this (tables and controllers; ε-exploration); the search and --out keep --floor. Off by default.")] = None,
     pessimism: Annotated[Optional[float], typer.Option("--pessimism", min=0.0, help="One-source greedy learning: search the estimate less C sigma sqrt(sum w~^2) (C times its standard error were the returns' spread the same everywhere; 1/ESS of the whole-history weights) instead of the estimate, so the policy run is one the data supports. Off (0) by default.")] = None,
     constraint_pessimism: ConstraintPessimismOpt = None,
+    trust_radius: Annotated[Optional[float], typer.Option("--trust-radius", min=0.0, help="One-source greedy learning: instead of the search over the whole class, small normalised gradient steps (0.1) from the last policy run, within this radius of it in natural coordinates (each distribution's logits; Boltzmann weights as they are), shrinking as R·sqrt(D/(D + k/B)) after k stored trials (D: --trust-decay, B: --batch); --out is that step on the final store. Off by default.")] = None,
+    trust_decay: Annotated[Optional[float], typer.Option("--trust-decay", min=0.0, help="--trust-radius: D of the shrink (default 50; 0: a constant radius).")] = None,
+    batch: Annotated[int, typer.Option("--batch", min=1, help="Trials run of each chosen policy (the search runs before every B-th trial of the store).")] = 1,
     step_size: Annotated[float, typer.Option("--step-size", min=0.0, help="REINFORCE and SARSA: initial step size α₀.")] = 0.01,
     step_decay: Annotated[float, typer.Option("--step-decay", min=0.0, help="REINFORCE and SARSA: α_t = α₀ / (1 + decay·t).")] = 0.0,
     baseline: Annotated[Optional[float], typer.Option("--baseline", min=0.0, max=1.0, help="REINFORCE: decay of the moving-average return baseline (omit with --no-baseline).")] = 0.9,
@@ -722,7 +725,8 @@ def learn(
                  "--init": init, "--until-stable": until_stable, "--search-tol": search_tol is not None,
                  "--external-memory": external_memory, "--memory-states": memory_states, "--features": features,
                  "--explore random": explore is not Explore.greedy, "--explore-floor": explore_floor,
-                 "--pessimism": pessimism, "--constraint-pessimism": constraint_pessimism}
+                 "--pessimism": pessimism, "--constraint-pessimism": constraint_pessimism,
+                 "--trust-radius": trust_radius, "--trust-decay": trust_decay is not None, "--batch": batch != 1}
         _learn_sarsa(env, store, trials, seed, out, step_size, step_decay, _parse_env_kwargs(env_kwargs), as_json,
                      [k for k, v in given.items() if v])
         return
@@ -747,6 +751,7 @@ def learn(
             reinforce_options={"step_size": step_size, "step_decay": step_decay, "baseline": None if no_baseline else baseline},
             stall_window=stall_window, search_tol=search_tol, phase_trials=phase_trials,
             explore_floor=explore_floor, pessimism=pessimism, constraint_pessimism=constraint_pessimism,
+            trust_radius=trust_radius, trust_decay=trust_decay, batch=batch,
         )
     d = result.to_dict(sources)
     if as_json:

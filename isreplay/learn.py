@@ -22,6 +22,7 @@ whenever the store doubles, which keeps their cost O(n) per iteration amortised.
 from __future__ import annotations
 
 import itertools
+import math
 import os
 import warnings
 from contextlib import contextmanager
@@ -55,6 +56,11 @@ INCREMENTAL_PREFIX_ELEMENTS = 2_000_000
 #: Greedy trials in a row that returned exactly the estimate before a neighbour is tried.
 STALL_WINDOW = 2
 
+#: ``learn(trust_radius=r)``: the radius after k stored trials in batches of B is
+#: r·√(D/(D + k/B)) with this D (``--trust-decay``), the shrink of
+#: ``benchmarks/fig5_5_trust_region.py``'s measured runs.
+TRUST_DECAY = 50.0
+
 
 # --------------------------------------------------------------------------- incremental mixture
 class IncrementalReplay:
@@ -65,8 +71,13 @@ class IncrementalReplay:
     multiplicity); log p̄(hⁱ) = Lᵢ − log n.
     """
 
-    def __init__(self, data: ReplayData):
+    def __init__(self, data: ReplayData, reuse_columns: bool = False):
         self.data = data
+        #: keep the last policy's column of log-likelihoods for its next trial (``learn
+        #: --batch``). Off by default: the kept column differs from a fresh one in the last
+        #: bit (trials padded to another length sum in another order), and greedy learning
+        #: in worlds with tied returns turns on the last bit (Cooperate-v0's phases)
+        self.reuse_columns = reuse_columns
         self.policies: list[Policy | None] = list(data.policies)
         self.policy_ids: list[str] = list(data.policy_ids or [str(j) for j in range(len(self.policies))])
         self.index = {pid: j for j, pid in enumerate(self.policy_ids)}
@@ -77,6 +88,8 @@ class IncrementalReplay:
         #: unnormalised per-step log-sums of the per-decision denominators, while they are
         #: grown a trial at a time (:meth:`_grow_prefix_density`); ``None`` otherwise
         self._prefix_sum: np.ndarray | None = None
+        #: (policy id, log A(hⁱ, π) of every stored trial) for the last trial's policy
+        self._column: tuple[str, np.ndarray] | None = None
 
     @property
     def n_spec(self) -> int:
@@ -93,8 +106,12 @@ class IncrementalReplay:
             self.policy_ids.append(policy_id)
             self.index[policy_id] = j
             self.counts = np.append(self.counts, 0.0)
-        # new column: every old trial under the new trial's policy
-        col = policy.log_likelihood(old.batch) if old.n_trials else np.zeros(0)
+        # new column: every old trial under the new trial's policy (kept from the last
+        # add when that was the same policy, e.g. a batch of trials of one policy)
+        if self._column is not None and self._column[0] == policy_id and len(self._column[1]) == old.n_trials:
+            col = self._column[1]
+        else:
+            col = policy.log_likelihood(old.batch) if old.n_trials else np.zeros(0)
         spec_old = ~old.propensity_trials
         log_sum = self.log_sum.copy()
         log_sum[spec_old] = np.logaddexp(log_sum[spec_old], col[spec_old])
@@ -102,6 +119,8 @@ class IncrementalReplay:
         self.counts[j] += 1
         used = np.flatnonzero(self.counts > 0)
         row = behaviour_log_likelihoods(new_batch, [self.policies[k] for k in used])
+        if self.reuse_columns:
+            self._column = (policy_id, np.append(col, row[0, int(np.flatnonzero(used == j)[0])]))
         row += np.log(self.counts[used])[None, :]
         log_sum = np.append(log_sum, logsumexp_rows(row))
         self.log_sum = log_sum
@@ -511,6 +530,9 @@ def learn(
     per_decision: bool = PER_DECISION,
     search_pessimism: float = 0.0,
     explore_floor: float | None = None,
+    batch: int = 1,
+    trust_radius: float | None = None,
+    trust_decay: float | None = TRUST_DECAY,
 ) -> LearnResult:
     """Run the importance-sampling learning loop until ``store`` holds ``n_trials`` trials.
 
@@ -570,7 +592,7 @@ def learn(
     """
     with learner_lock(store):
         data = store.load()
-        inc = IncrementalReplay(data)
+        inc = IncrementalReplay(data, reuse_columns=batch > 1)
         want_per_decision = bool(per_decision and normalized)
         sampled = SampledEstimates(source, normalized, per_decision=False)
 
@@ -578,20 +600,42 @@ def learn(
             """The greedy search on ``d`` from the best sampled start, and the sampled estimates.
             Per-decision where it applies to ``d`` (:func:`per_decision_applies`: once some
             trial earns before its last step it applies to every later store, so the
-            estimate switches at most once, and the sampled estimates are rebuilt then)."""
+            estimate switches at most once, and the sampled estimates are rebuilt then).
+            With ``trust_radius``: the search within the trust region of the last policy
+            run (no sampled estimates)."""
             nonlocal sampled
             per_decision = want_per_decision and per_decision_applies(d, template)
             if per_decision != sampled.per_decision:
                 sampled = SampledEstimates(source, normalized, per_decision=per_decision)
-            cands = [j for j, p in enumerate(d.policies) if p is not None and type(p) is type(template)
-                     and p.n_params == template.n_params]
-            values = sampled.refresh(d, cands)
+            start = radius = None
+            if trust_radius:
+                start, radius, values = trust_center(d), trust_radius_at(d.n_trials), {}
+            else:
+                cands = [j for j, p in enumerate(d.policies) if p is not None and type(p) is type(template)
+                         and p.n_params == template.n_params]
+                values = sampled.refresh(d, cands)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", ConvergenceWarning)
                 res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max,
                                       sampled_values=values, floor=floor, ftol=search_tol,
-                                      per_decision=per_decision, pessimism=search_pessimism)
+                                      per_decision=per_decision, pessimism=search_pessimism,
+                                      start=start, radius=radius)
             return res, values
+
+        def trust_radius_at(n: int) -> float:
+            return trust_radius * (math.sqrt(trust_decay / (trust_decay + n / batch)) if trust_decay else 1.0)
+
+        def trust_center(d: ReplayData) -> Policy:
+            """The last policy run (the greedy choice behind it where it was softened or a
+            neighbour), else the last stored trial's policy if of the searched class, else
+            the first policy."""
+            if result.iterations:
+                it = result.iterations[-1]
+                return it.greedy if it.greedy is not None else it.policy
+            last = d.policies[int(d.policy_index[-1])] if d.n_trials else None
+            if last is not None and type(last) is type(template) and last.n_params == template.n_params:
+                return last
+            return init or template
 
         result = LearnResult(n_trials=data.n_trials)
         first = data.n_trials
@@ -602,7 +646,12 @@ def learn(
                 rng = np.random.default_rng(_trial_seed(seed, k) if seed is not None else None)
                 est = ssq = conv = None
                 greedy, explored = None, False
-                if inc.data.n_trials == 0:
+                reused = bool(batch > 1 and k % batch and result.iterations)
+                if reused:  # the rest of a batch: the same policy
+                    prev = result.iterations[-1]
+                    policy, greedy, explored = prev.policy, prev.greedy, prev.explored
+                    est, ssq, conv = prev.estimate, prev.sum_sq_weights, prev.converged
+                elif inc.data.n_trials == 0:
                     policy = init or template
                 elif explore == "random":
                     if random_policy is None:
@@ -639,7 +688,7 @@ def learn(
                 result.n_trials = k + 1
                 if progress is not None:
                     progress(it)
-                if est is not None:
+                if est is not None and not reused:  # the stopping rule counts searches, not a batch's repeats
                     history.append(est)
                     chosen.append((policy if greedy is None else greedy).params)
                     if until_stable and is_stable(chosen, history, until_stable):
@@ -655,6 +704,9 @@ def learn(
                 return result
             res, values = greedy_search(d)
             s = res.estimate.sources[d.batch.sources[source]]
+            if trust_radius:  # the step the next trial would run
+                result.best, result.best_estimate = res.policy, s.value
+                return result
             if explore_floor:
                 # the stored policies were run softened: the candidates are instead the
                 # greedy choices behind the most recent of them, so --out keeps ``floor``

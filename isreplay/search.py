@@ -48,6 +48,11 @@ GOLDEN = (math.sqrt(5) - 1) / 2  # 0.618...
 #: seed 0 fell to (15.3, 20.4) at 1e-9, so the default stays here.
 SEARCH_FTOL = 1e-6
 
+#: Trust-region search (:func:`trust_region_ascent`): the length of each normalised
+#: gradient step in natural coordinates, and the most steps one search takes (those of
+#: ``benchmarks/fig5_5_trust_region.py``'s measured runs).
+TRUST_STEP, TRUST_STEPS = 0.1, 30
+
 
 class ConvergenceWarning(UserWarning):
     """The search stopped at its iteration limit before converging."""
@@ -262,6 +267,91 @@ def conjugate_gradient_ascent(
     if not converged:
         warnings.warn(f"policy search did not converge in {max_iter} iterations", ConvergenceWarning, stacklevel=2)
     return AscentResult(x, float(f), it, n_eval, converged, message)
+
+
+class NaturalCoordinates:
+    """Unconstrained coordinates z of a :class:`Constraints` set: each probability block
+    θ = ε + (1 − kε)·softmax(z) (its logits; ε the floor, k the block's size), so every
+    z is feasible and a block near a vertex moves slowly; every other coordinate is
+    itself, clipped to its box."""
+
+    def __init__(self, constraints: Constraints):
+        self.c = constraints
+        self.blocks = [(a, b) for a, b in constraints.blocks if 1.0 - (b - a) * constraints.floor > 0]
+
+    def to_z(self, theta: np.ndarray) -> np.ndarray:
+        z = np.array(theta, dtype=float)
+        f = self.c.floor
+        for a, b in self.blocks:
+            soft = (z[a:b] - f) / (1.0 - (b - a) * f)
+            z[a:b] = np.log(np.maximum(soft, 1e-12))
+        return z
+
+    def to_theta(self, z: np.ndarray) -> np.ndarray:
+        theta = np.clip(z, self.c.low, self.c.high)
+        f = self.c.floor
+        for a, b in self.blocks:
+            e = np.exp(z[a:b] - z[a:b].max())
+            theta[a:b] = f + (1.0 - (b - a) * f) * e / e.sum()
+        return theta
+
+    def grad(self, z: np.ndarray, g_theta: np.ndarray) -> np.ndarray:
+        """The gradient in z of a function whose gradient in θ = to_theta(z) is ``g_theta``."""
+        g = np.array(g_theta, dtype=float)
+        f = self.c.floor
+        for a, b in self.blocks:
+            e = np.exp(z[a:b] - z[a:b].max())
+            soft = e / e.sum()
+            sg = soft * g[a:b]
+            g[a:b] = (1.0 - (b - a) * f) * (sg - soft * sg.sum())
+        return g
+
+
+def trust_region_ascent(
+    fun: Callable[[np.ndarray, bool], tuple[float, np.ndarray | None]],
+    x0: np.ndarray,
+    constraints: Constraints,
+    radius: float,
+    *,
+    step: float = TRUST_STEP,
+    max_steps: int = TRUST_STEPS,
+) -> AscentResult:
+    """Climb ``fun`` a little from ``x0``: normalised gradient steps of length ``step`` in
+    :class:`NaturalCoordinates` z, within ‖z − z₀‖ ≤ ``radius`` (a step that leaves the
+    ball ends on its surface), stopping at the first step that does not raise the value
+    (or that the ball leaves no room for), or after ``max_steps``. ``fun`` as for
+    :func:`conjugate_gradient_ascent` (−inf: infeasible)."""
+    if not (np.isfinite(radius) and radius > 0):
+        raise ValueError(f"the trust radius must be a positive number, got {radius}")
+    nat = NaturalCoordinates(constraints)
+    z0 = nat.to_z(constraints.project(np.asarray(x0, dtype=float)))
+    z = z0
+    f, g = fun(nat.to_theta(z), True)
+    n_eval, n = 1, 0
+    if not np.isfinite(f):
+        return AscentResult(nat.to_theta(z), float(f), 0, n_eval, False, "the starting point is infeasible")
+    message = "step limit reached"
+    for n in range(1, max_steps + 1):
+        gz = nat.grad(z, g)
+        norm = float(np.linalg.norm(gz))
+        if not (np.isfinite(norm) and norm > 1e-14):
+            message = "gradient is zero"
+            break
+        nxt = z + step * gz / norm
+        d = nxt - z0
+        dn = float(np.linalg.norm(d))
+        if dn > radius:
+            nxt = z0 + d * (radius / dn)
+        if np.linalg.norm(nxt - z) <= 1e-9 * step:
+            message = "on the trust region's surface"
+            break
+        f2, g2 = fun(nat.to_theta(nxt), True)
+        n_eval += 1
+        if not (np.isfinite(f2) and f2 > f) or g2 is None:
+            message = "a step did not raise the value"
+            break
+        z, f, g = nxt, float(f2), g2
+    return AscentResult(nat.to_theta(z), float(f), n, n_eval, True, message)
 
 
 def _line_search(value, x, f0, d, c: Constraints, step, scale, tol):
@@ -729,6 +819,7 @@ def optimize_policy(
     ftol: float = SEARCH_FTOL,
     per_decision: bool = False,
     pessimism: float = 0.0,
+    radius: float | None = None,
 ) -> SearchResult:
     """Greedy search (§2.6) of ``template``'s class on the estimate of one source.
 
@@ -738,8 +829,12 @@ def optimize_policy(
     with ``theta_max`` only policies with Σ w̃² ≤ θ count, and when no sampled policy
     qualifies the best sampled policy is reused as is (§3.3). ``per_decision``: search the
     per-decision normalised estimate (``normalized`` is then ignored; Σ w̃² is the worst
-    step's, :class:`isreplay.per_decision.PerDecisionEstimator`).
+    step's, :class:`isreplay.per_decision.PerDecisionEstimator`). ``radius``: instead, a
+    few small steps from ``start`` (which must then be given) within that radius of it
+    in natural coordinates (:func:`trust_region_ascent`).
     """
+    if radius is not None and start is None:
+        raise EstimationError("a trust-region search needs the policy it starts from (start=...)")
     if isinstance(source, str):
         if source not in data.batch.sources:
             raise EstimationError(f"unknown source {source!r} (sources: {', '.join(data.batch.sources)})")
@@ -787,6 +882,11 @@ def optimize_policy(
                             "no sampled policy meets the variance bound; reusing the best sampled policy",
                             start_label, reused_sampled_policy=True)
     x0 = constraints.project(start.params)
+    if radius is not None:
+        res = trust_region_ascent(objective, x0, constraints, radius)
+        best = template.with_params(res.theta)
+        return SearchResult(best, estimator.estimate(best, data), res.value, res.converged, res.n_iterations,
+                            res.n_evaluations, res.message, start_label)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ConvergenceWarning)
         res = conjugate_gradient_ascent(objective, x0, constraints, max_iter=max_iter, ftol=ftol)

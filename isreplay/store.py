@@ -548,6 +548,10 @@ class Store:
     def __init__(self, path: Path, info: StoreInfo):
         self.path = Path(path)
         self.info = info
+        #: policy ids this object has written or checked against their file (files are
+        #: written once, atomically, and never changed), with the canonical spec: a
+        #: learning loop that runs one policy for a batch of trials checks its file once
+        self._known_policies: dict[str, str | None] = {}
 
     # ---------------------------------------------------------------- paths
     @property
@@ -629,10 +633,14 @@ class Store:
             )
         pid = policy_id or policy_id_for(spec)
         final = self.policies_dir / f"{_safe_name(pid)}.parquet"
+        want = None if spec is None else canonical_spec(spec)
+        if pid in self._known_policies and self._known_policies[pid] == want and final.exists():
+            return pid
         if final.exists():
             existing = self._read_policy_file(final)
-            if existing.get(pid, "missing") != (None if spec is None else canonical_spec(spec)):
+            if existing.get(pid, "missing") != want:
                 raise StoreError(f"{final}: policy id {pid!r} is already stored with a different spec")
+            self._known_policies[pid] = want
             return pid
         table = pa.table(
             {"policy_id": [pid], "spec": [None if spec is None else canonical_spec(spec)], "created_at": [_now()]},
@@ -640,6 +648,7 @@ class Store:
         )
         self.policies_dir.mkdir(exist_ok=True)
         _atomic_write(final, lambda tmp: pq.write_table(table, tmp))
+        self._known_policies[pid] = want
         return pid
 
     def _check_policy(self, policy: Policy) -> None:

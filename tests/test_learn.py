@@ -39,11 +39,14 @@ def _three_trial_store(tmp_path, seed: int):
     return env, store, rng, pols
 
 
-def test_incremental_cache_equals_a_full_recompute(tmp_path):
+@pytest.mark.parametrize("reuse", [False, True])
+def test_incremental_cache_equals_a_full_recompute(tmp_path, reuse):
     env, store, rng, pols = _three_trial_store(tmp_path, 0)
-    inc = IncrementalReplay(store.load())
-    for k in range(6):
-        p = pols[k % 2] if k < 3 else TabularPolicy(rng.dirichlet([1, 1], size=2))  # repeats and new ones
+    inc = IncrementalReplay(store.load(), reuse_columns=reuse)
+    new = TabularPolicy(rng.dirichlet([1, 1], size=2))
+    # repeats, a run of one policy (its kept column), and new ones
+    for k, p in enumerate([pols[0], pols[1], pols[0], new, new, new, TabularPolicy(rng.dirichlet([1, 1], size=2)),
+                           pols[2]]):
         t = run_trial(env, p, rng, seed=k)
         store.append([t], p)
         data = inc.add(t, p, policy_id_for(p.to_spec()))
@@ -54,6 +57,10 @@ def test_incremental_cache_equals_a_full_recompute(tmp_path):
         np.testing.assert_allclose(np.sort(data.log_density), np.sort(fresh.log_density), rtol=1e-12)
         assert data.n_trials == fresh.n_trials == 4 + k
         del order
+    if reuse:  # learn --batch: the last policy's column is kept for its next trial
+        assert inc._column[0] == policy_id_for(pols[2].to_spec())
+    else:  # batch 1: every column fresh, so learning is bit-for-bit what it was
+        assert inc._column is None
 
 
 def test_incremental_prefix_denominators_equal_a_full_recompute(tmp_path, monkeypatch):

@@ -138,8 +138,8 @@ def _cli(capsys, args):
 
 
 @pytest.mark.parametrize("extra, needle", [
-    (["--explore-floor", "0.05", "--learner", "reinforce"], "--explore-floor apply to one-source greedy learning"),
-    (["--pessimism", "1", "--explore", "random"], "--pessimism apply to one-source greedy learning"),
+    (["--explore-floor", "0.05", "--learner", "reinforce"], "--explore-floor applies to one-source greedy learning"),
+    (["--pessimism", "1", "--explore", "random"], "--pessimism applies to one-source greedy learning"),
     (["--explore-floor", "0.5"], "--explore-floor must lie in (0, 0.5)"),
 ])
 def test_cli_refuses_the_options_where_they_do_not_apply(capsys, tmp_path, extra, needle):
@@ -153,7 +153,7 @@ def test_cli_refuses_the_options_where_they_do_not_apply(capsys, tmp_path, extra
 def test_cli_refuses_them_on_joint_learning(capsys, tmp_path):
     code, _, err = _cli(capsys, ["learn", "isreplay/Cooperate-v0", "--store", str(tmp_path / "s"), "--policy-class", "tabular",
               "--trials", "3", "--joint", "--weights", "0.5,0.5", "--pessimism", "1"])
-    assert code == 1 and "--pessimism apply to one-source greedy learning" in err
+    assert code == 1 and "--pessimism applies to one-source greedy learning" in err
     assert not (tmp_path / "s").exists()
 
 

@@ -1,0 +1,190 @@
+"""The trust-region search of ``learn --trust-radius`` (issue 16, fig 5.5): natural
+coordinates, the bounded ascent, the loop's batches and centres, the CLI, and the market
+table it learns, judged exactly."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from isreplay.api import store_info_for_env
+from isreplay.cli import main
+from isreplay.learn import TRUST_DECAY, learn
+from isreplay.policies import BoltzmannPolicy, TabularPolicy
+from isreplay.search import EstimateObjective, NaturalCoordinates, optimize_policy, trust_region_ascent
+from isreplay.store import Store
+from isreplay.worlds import make_env
+from tests.test_per_decision_search import _fsc, _ragged_data, _tab
+
+LR = "isreplay/LeftRight-v0"
+
+
+def _dist(nat: NaturalCoordinates, a: np.ndarray, b: np.ndarray) -> float:
+    """‖z(a) − z(b)‖ with each distribution's logits centred (they are defined up to a shift;
+    the ascent's steps keep every block's sum)."""
+    d = nat.to_z(np.asarray(a, dtype=float)) - nat.to_z(np.asarray(b, dtype=float))
+    for lo, hi in nat.blocks:
+        d[lo:hi] -= d[lo:hi].mean()
+    return float(np.linalg.norm(d))
+
+
+@pytest.mark.parametrize("make", [_tab, _fsc])
+def test_natural_coordinates_round_trip_and_chain_rule(make):
+    """to_theta(to_z(θ)) = θ for a floored policy; grad is the gradient in z of the
+    estimate (eq. 2.2) by central differences."""
+    data, rng = _ragged_data(make)
+    pol = make(rng)
+    c = pol.constraints(1e-3)
+    nat = NaturalCoordinates(c)
+    theta = c.project(pol.params)
+    np.testing.assert_allclose(nat.to_theta(nat.to_z(theta)), theta, atol=1e-12)
+    obj = EstimateObjective(data, pol, 0, True)
+    z = nat.to_z(theta) + 0.3 * rng.normal(size=theta.size)
+    f, g = obj(nat.to_theta(z), True)
+    gz = nat.grad(z, g)
+    h = 1e-6
+    num = np.array([(obj(nat.to_theta(z + h * e), False)[0] - obj(nat.to_theta(z - h * e), False)[0]) / (2 * h)
+                    for e in np.eye(len(z))])
+    np.testing.assert_allclose(gz, num, rtol=1e-5, atol=1e-6 * max(1.0, np.abs(num).max()))
+    # every z maps into the feasible set
+    t = nat.to_theta(rng.normal(scale=20.0, size=theta.size))
+    np.testing.assert_allclose(c.project(t), t, atol=1e-12)
+
+
+def test_boltzmann_weights_are_their_own_natural_coordinates():
+    pol = BoltzmannPolicy.zeros("robot", 20)
+    c = pol.constraints()
+    nat = NaturalCoordinates(c)
+    w = np.linspace(-3, 3, pol.n_params)
+    np.testing.assert_array_equal(nat.to_z(w), w)
+    np.testing.assert_array_equal(nat.grad(w, np.arange(pol.n_params, dtype=float)), np.arange(pol.n_params))
+    np.testing.assert_array_equal(nat.to_theta(np.full(pol.n_params, 99.0)), np.full(pol.n_params, 20.0))
+
+
+def test_ascent_stays_in_the_ball_and_climbs_to_the_maximum():
+    """f(θ) = −‖θ − θ*‖² (one maximum, inside the floored simplex): each run ends no
+    farther than the radius from the start, never lower than it, and with a radius that
+    covers θ* and enough steps it ends at θ*."""
+    pol = TabularPolicy.uniform(3, 3)
+    c = pol.constraints(1e-3)
+    nat = NaturalCoordinates(c)
+    best = nat.to_theta(np.array([2.0, -1.0, 0.0, 0.0, 1.0, 0.0, -1.0, 0.0, 1.5]))
+
+    def fun(theta, need_grad=True):
+        return -float((theta - best) @ (theta - best)), -2 * (theta - best)
+
+    x0 = c.project(pol.params)
+    f0 = fun(x0)[0]
+    for radius in (0.05, 0.3, 1.0):
+        r = trust_region_ascent(fun, x0, c, radius)
+        assert _dist(nat, r.theta, x0) <= radius + 1e-9 and r.value >= f0
+    far = trust_region_ascent(fun, x0, c, 50.0, step=0.01, max_steps=2000)
+    np.testing.assert_allclose(far.theta, best, atol=0.01)
+    with pytest.raises(ValueError, match="positive"):
+        trust_region_ascent(fun, x0, c, 0.0)
+
+
+def test_optimize_policy_with_a_radius_needs_a_start_and_keeps_to_it():
+    data, rng = _ragged_data(_tab)
+    start = _tab(rng)
+    with pytest.raises(Exception, match="needs the policy it starts from"):
+        optimize_policy(data, start, radius=0.2)
+    res = optimize_policy(data, start, start=start, radius=0.2)
+    nat = NaturalCoordinates(start.constraints())
+    assert _dist(nat, res.policy.params, start.constraints().project(start.params)) <= 0.2 + 1e-9
+    full = optimize_policy(data, start, start=start)
+    assert res.objective <= full.objective + 1e-9  # the ball can only cost estimate
+    assert res.objective >= EstimateObjective(data, start)(start.constraints().project(start.params), False)[0]
+
+
+def test_learn_runs_batches_of_one_policy_each_a_shrinking_step_from_the_last(tmp_path):
+    env = make_env(LR)
+    store = Store.create(tmp_path / "s", store_info_for_env(env, LR, {}, None))
+    template = TabularPolicy.uniform(2, 2)
+    r, B = 0.4, 4
+    res = learn(env, store, template, 24, seed=0, batch=B, trust_radius=r)
+    its = res.iterations
+    assert len(its) == 24
+    for k, it in enumerate(its):  # one policy per batch of B trials
+        assert it.policy_id == its[k - k % B].policy_id
+    nat = NaturalCoordinates(template.constraints())
+    for b in range(1, 24 // B):
+        prev, cur = its[(b - 1) * B].policy, its[b * B].policy
+        dz = _dist(nat, cur.params, prev.params)
+        assert dz <= r * np.sqrt(TRUST_DECAY / (TRUST_DECAY + b)) + 1e-9, (b, dz)
+    # --out: the step from the last policy run on the final store
+    dz = _dist(nat, res.best.params, its[-1].policy.params)
+    assert dz <= r * np.sqrt(TRUST_DECAY / (TRUST_DECAY + 24 / B)) + 1e-9
+
+
+def test_learn_continues_from_the_stored_last_policy(tmp_path):
+    """A rerun on the same store starts its first step from the last stored trial's policy."""
+    env = make_env(LR)
+    store = Store.create(tmp_path / "s", store_info_for_env(env, LR, {}, None))
+    template = TabularPolicy.uniform(2, 2)
+    first = learn(env, store, template, 6, seed=1, trust_radius=0.3)
+    more = learn(env, store, template, 7, seed=1, trust_radius=0.3)
+    nat = NaturalCoordinates(template.constraints())
+    dz = _dist(nat, more.iterations[0].policy.params, first.iterations[-1].policy.params)
+    assert 0 < dz <= 0.3 * np.sqrt(TRUST_DECAY / (TRUST_DECAY + 6)) + 1e-9
+
+
+def _cli(capsys, args):
+    with pytest.raises(SystemExit) as exc:
+        main([str(a) for a in args])
+    out = capsys.readouterr()
+    return exc.value.code, out.out, out.err
+
+
+@pytest.mark.parametrize("extra, needle", [
+    (["--trust-decay", "10"], "--trust-decay shapes --trust-radius's shrink; give --trust-radius too"),
+    (["--trust-radius", "0"], "--trust-radius must be a positive number"),
+    (["--trust-radius", "0.2", "--explore", "random"], "--trust-radius applies to one-source greedy learning"),
+    (["--batch", "5", "--learner", "reinforce"], "--batch applies to one-source greedy learning"),
+])
+def test_cli_refuses_trust_options_where_they_do_not_apply(capsys, tmp_path, extra, needle):
+    code, _, err = _cli(capsys, ["learn", LR, "--store", tmp_path / "s", "--policy-class", "tabular", "--trials", "3",
+                                 *extra])
+    assert code == 1, err
+    assert needle in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "s").exists()
+
+
+def test_cli_learn_with_a_trust_region_writes_its_step(capsys, tmp_path):
+    out = tmp_path / "p.json"
+    code, stdout, err = _cli(capsys, ["learn", LR, "--store", tmp_path / "s", "--policy-class", "tabular",
+                                      "--trials", "12", "--seed", "0", "--trust-radius", "0.5", "--batch", "3",
+                                      "--out", out, "--json"])
+    assert code in (0, None), err
+    d = json.loads(stdout)
+    assert d["n_trials"] == 12 and len(d["returns"]) == 12
+    ids = pq.read_table(tmp_path / "s" / "trials", columns=["policy_id"])["policy_id"].to_pylist()
+    assert len(ids) == 12 and all(ids[k] == ids[k - k % 3] for k in range(12))  # one policy per batch of 3
+    assert json.loads(out.read_text())["class"] == "tabular"
+
+
+@pytest.mark.slow
+def test_market_table_by_trust_region_ends_near_the_best_threshold(tmp_path):
+    """Issue 16, fig 5.5 at noise 0.2: ``learn --trust-radius 0.3 --batch 20 --trials
+    4000`` from the uniform table writes a table within 2 a day of the best threshold
+    (k = 1, exact −33.84), judged by the exact market chain."""
+    from isreplay.api import learn_in_env
+    from isreplay.worlds.market import threshold_policy
+    from isreplay.worlds.market_exact import market_exact
+
+    res, _ = learn_in_env("isreplay/Market-v0", tmp_path / "s", "tabular", 4000, env_kwargs={"noise": 0.2}, seed=0,
+                          trust_radius=0.3, batch=20)
+    best = max(market_exact(threshold_policy(k), 0.2).profit for k in (1, 2, 3))
+    assert best - market_exact(res.best, 0.2).profit <= 2.0
+
+
+def test_the_stopping_rule_counts_searches_not_a_batchs_repeats(tmp_path):
+    """§5.2.3's rule over 5 trials: with batches of 5 a batch's repeats (same policy, same
+    estimate) would look stable at once; it needs 5 searches, so 3 batches do not stop."""
+    env = make_env(LR)
+    store = Store.create(tmp_path / "s", store_info_for_env(env, LR, {}, None))
+    res = learn(env, store, TabularPolicy.uniform(2, 2), 15, seed=0, batch=5, trust_radius=0.01, until_stable=5)
+    assert not res.stopped_stable and res.n_trials == 15
