@@ -916,9 +916,25 @@ def learn_in_env(
                               random_policy=sampler, floor=chooser.floor,
                               stall_window=STALL_WINDOW if stall_window is None else stall_window,
                               search_tol=chooser.search_tol)
+    if result.best is not None and result.best_estimate is not None:
+        result.best_support = estimate_support(s, result.best, normalized)
     if out is not None and result.best is not None:
         _save_out(result.best, out)
     return result, s.info.sources
+
+
+def estimate_support(store: Store, policy: Policy, normalized: bool = True) -> dict:
+    """How far the trials in ``store`` support an estimate of ``policy``'s return: the
+    effective sample size of its whole-history importance weights (``ess`` = 1/Σw̃²;
+    ``None`` where every weight is zero), the largest weight's share of the total, and the
+    estimator's notes (low effective sample size, support violations). ``learn`` reports
+    it for the policy ``--out`` writes: a greedy choice can rest on one lucky trial."""
+    est = MixtureEstimator(normalized).estimate(policy, store.load())
+    first = next(iter(est.sources.values()), None)
+    finite = lambda v: float(v) if v is not None and np.isfinite(v) else None  # noqa: E731
+    return {"ess": None if first is None or est.degenerate else finite(first.ess),
+            "max_weight_share": None if first is None or est.degenerate else finite(first.max_weight_share),
+            "notes": est.notes()}
 
 
 def evaluate_in_env(

@@ -759,7 +759,10 @@ def learn(
         return
     typer.echo(f"{store}: {d['n_trials']} trials ({d['n_new_trials']} new)" + ("; stopped: stable" if d["stopped_stable"] else ""))
     if d["best_estimate"] is not None:
-        typer.echo(f"  estimate of the final policy: {_fmt(d['best_estimate'])}")
+        ess = "" if d["best_ess"] is None else f" (ESS {d['best_ess']:.3g} of {d['n_trials']} trials)"
+        typer.echo(f"  estimate of the final policy: {_fmt(d['best_estimate'])}{ess}")
+        for note in d["best_notes"]:
+            typer.echo(f"note: {note}", err=True)
     if out is not None:
         typer.echo(f"wrote {out}")
 

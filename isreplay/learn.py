@@ -403,12 +403,20 @@ class LearnResult:
     best_estimate: float | None = None
     n_trials: int = 0
     stopped_stable: bool = False
+    #: what the final store says of ``best``'s estimate: the effective sample size of its
+    #: whole-history weights (``ess``, 1/Σw̃²), the largest weight's share and the
+    #: estimator's notes (low ESS, support violations); set by ``api.learn_in_env``
+    best_support: dict | None = None
 
     def to_dict(self, sources: tuple[str, ...]) -> dict:
+        support = self.best_support or {}
         return {
             "n_trials": self.n_trials,
             "n_new_trials": len(self.iterations),
             "best_estimate": self.best_estimate,
+            "best_ess": support.get("ess"),
+            "best_max_weight_share": support.get("max_weight_share"),
+            "best_notes": list(support.get("notes", [])),
             "best_policy": None if self.best is None else self.best.to_spec(),
             "stopped_stable": self.stopped_stable,
             "returns": [{s: float(it.returns[k]) for k, s in enumerate(sources)} for it in self.iterations],

@@ -201,3 +201,30 @@ def test_cli_optimize_with_constraint_pessimism_meets_the_bound_by_its_lower_val
                                     "--constraint", "source2>=8", "--out", str(out), "--json"])
     p2 = json.loads(stdout)["sources"]["source2"]  # without it the search sits on the bound by the estimate alone
     assert code == 0 and p2["value"] - sigma * np.sqrt(p2["sum_sq_weights"]) < 8
+
+
+def test_learn_reports_the_support_of_the_policy_it_writes(capsys, tmp_path):
+    """A greedy choice can rest on one lucky trial (the tiger, seed 2, 100 trials: estimate
+    +39 at ESS 2.5 for a controller exactly worth −220). ``learn`` reports the written
+    policy's effective sample size (1/Σw̃², eq. 2.2's weights on the final store) and the
+    estimator's low-ESS note, in the text and in --json; REINFORCE, which chooses by no
+    estimate, reports null."""
+    store = tmp_path / "s"
+    code, out, err = _cli(capsys, ["learn", "isreplay/LeftRight-v0", "--store", store, "--policy-class", "tabular",
+                                   "--trials", "6", "--seed", "3", "--out", tmp_path / "p.json", "--json"])
+    assert code == 0, err
+    d = json.loads(out)
+    from isreplay.policies import load_policy
+
+    est = MixtureEstimator(True).estimate(load_policy(tmp_path / "p.json"), Store.open(store).load())
+    s = next(iter(est.sources.values()))
+    assert d["best_ess"] == pytest.approx(s.ess, rel=1e-12) and 0 < d["best_ess"] <= 6
+    assert d["best_max_weight_share"] == pytest.approx(s.max_weight_share, rel=1e-12)
+    assert any(n.startswith("low effective sample size") for n in d["best_notes"])  # ESS ≤ 6 < 10
+    code, out, err = _cli(capsys, ["learn", "isreplay/LeftRight-v0", "--store", store, "--policy-class", "tabular",
+                                   "--trials", "6", "--seed", "3"])
+    assert code == 0 and f"(ESS {d['best_ess']:.3g} of 6 trials)" in out and "note: low effective sample size" in err
+    code, out, err = _cli(capsys, ["learn", "isreplay/LeftRight-v0", "--store", tmp_path / "r", "--policy-class",
+                                   "tabular", "--trials", "3", "--seed", "0", "--learner", "reinforce", "--json"])
+    d = json.loads(out)
+    assert code == 0 and d["best_estimate"] is None and d["best_ess"] is None and d["best_notes"] == []
