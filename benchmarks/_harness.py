@@ -395,9 +395,35 @@ def to_jsonable(x: Any) -> Any:
     return x
 
 
+def environment() -> dict:
+    """The Python, the packages and the CPU a figure was measured with: greedy learning
+    branches on rounding-level differences (ties, near-equal estimates), so another
+    numpy/scipy build or CPU can take another search path from the same seed."""
+    import platform
+    from importlib import metadata
+
+    versions = {}
+    for name in ("numpy", "scipy", "polars", "pyarrow", "gymnasium"):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return {"python": platform.python_version(), **versions, "cpu": cpu}
+
+
 def write_json(obj: dict, path: str | Path) -> Path:
+    """``obj`` as JSON at ``path``, with the measuring :func:`environment` (unless ``obj``
+    has one)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    if isinstance(obj, dict) and "environment" not in obj:
+        obj = {**obj, "environment": environment()}
     path.write_text(json.dumps(to_jsonable(obj), indent=1) + "\n")
     return path
 
