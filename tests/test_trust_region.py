@@ -11,12 +11,12 @@ import pyarrow.parquet as pq
 import pytest
 
 from isreplay.api import store_info_for_env
-from isreplay.cli import main
 from isreplay.learn import TRUST_DECAY, learn
 from isreplay.policies import BoltzmannPolicy, TabularPolicy
 from isreplay.search import EstimateObjective, NaturalCoordinates, optimize_policy, trust_region_ascent
 from isreplay.store import Store
 from isreplay.worlds import make_env
+from tests.test_learn_options import _cli
 from tests.test_per_decision_search import _fsc, _ragged_data, _tab
 
 LR = "isreplay/LeftRight-v0"
@@ -130,13 +130,6 @@ def test_learn_continues_from_the_stored_last_policy(tmp_path):
     nat = NaturalCoordinates(template.constraints())
     dz = _dist(nat, more.iterations[0].policy.params, first.iterations[-1].policy.params)
     assert 0 < dz <= 0.3 * np.sqrt(TRUST_DECAY / (TRUST_DECAY + 6)) + 1e-9
-
-
-def _cli(capsys, args):
-    with pytest.raises(SystemExit) as exc:
-        main([str(a) for a in args])
-    out = capsys.readouterr()
-    return exc.value.code, out.out, out.err
 
 
 @pytest.mark.parametrize("extra, needle", [
