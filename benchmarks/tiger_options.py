@@ -8,7 +8,7 @@ For each configuration and seed, what a user gets:
 
 from an empty store (:func:`_harness.cli_reading`, the CLI's own call), and the exact
 expected return of the policy it writes. Configurations: the defaults (per-decision
-normalised search, final pessimistic choice c = 0.5), variance control ``--theta``
+normalised search, final pessimistic choice c = 1), variance control ``--theta``
 (thesis §3.3), a pessimistic search ``--pessimism C`` (R̂ − C·σ̂·√Σw̃²) and
 ε-exploration ``--explore-floor E`` (the greedy policy run softened to every probability
 ≥ E; the search and ``--out`` keep the 1e-3 floor, which alone costs always-listening

@@ -213,12 +213,15 @@ def _stalled(data: ReplayData, source: int, estimate: float | None, window: int)
 #: R̂ − c·σ̂·√Σw̃², with σ̂ the standard deviation of the stored returns of the source and
 #: c = FINAL_PESSIMISM: the estimate less c times its standard error were the returns'
 #: spread the same everywhere (σ̂√Σw̃² = σ̂/√ESS). It prefers a policy the data supports
-#: to one that a few lucky trials carry. Measured on left-right (learn --trials n --out,
-#: judged exactly, ≥ 95 % of the optimum; seeds 0-9 / 100-139): n = 10: 8/10, 24/40
-#: (the policy of the last trial: 6/10, 22/40); n = 20: 10/10, 38/40 (9/10, 36/40);
-#: n = 30: 10/10, 39/40; n = 50: 10/10, 40/40. c = 1 and 2 gave 7/10 at n = 10, c = 0
-#: (the plain estimate) 7/10 and 19/40.
-FINAL_PESSIMISM = 0.5
+#: to one that a few lucky trials carry. Measured with the per-decision search (learn
+#: --trials n --out, judged exactly): left-right, ≥ 95 % of the optimum on seeds 0-9 /
+#: 100-139, c = 1 and c = 0.5 alike: 10/10, 38/40 at n = 10; 10/10, 39/40 at 20; 10/10,
+#: 39/40 at 30; 10/10, 40/40 at 50. The tiger (2-state controllers, 100 trials, seeds
+#: 0-9): c = 1 gives -11.90, -11.66, -11.77, -11.76, -18.39, -9.33, -10.88, -13.70,
+#: -3.66, -14.30; c = 0.5 the same but -219.59 on seed 2 (a controller estimated at +39
+#: on ESS 2.5), -9.18 on 5 and -3.36 on 8; c = 1.5 and 2 lose up to 2.6 elsewhere.
+#: (With the whole-history search, c = 0.5 was chosen: c = 1 and 2 gave 7/10 at n = 10.)
+FINAL_PESSIMISM = 1.0
 #: Single-source greedy learning (``learn`` without a chooser, normalised) searches, and
 #: chooses what ``--out`` writes, on the per-decision normalised estimate
 #: (:mod:`isreplay.per_decision`; each step's reward weighted by the importance ratio of

@@ -341,7 +341,7 @@ def test_final_choice_prefers_the_supported_policy_to_the_lucky_one(tmp_path):
     est = MixtureEstimator().estimate(steady, data).sources["reward"]
     v, ssq = est.value, est.sum_sq_weights
     assert ssq == pytest.approx(1 / 8)
-    # an estimate 0.2 σ̂ higher, that one trial carries: worse by c = 0.5 (0.5 − 0.5/√8 > 0.2)
+    # an estimate 0.2 σ̂ higher, that one trial carries: worse at c = 1 (1 − 1/√8 > 0.2)
     lucky, lucky_value, lucky_ssq = TabularPolicy([[0.9, 0.1], [0.9, 0.1]]), v + 0.2 * sigma, 1.0
     assert pessimistic_score(v, ssq, sigma) == pytest.approx(v - FINAL_PESSIMISM * sigma * np.sqrt(1 / 8))
     best, value = final_choice(data, steady, lucky, lucky_value, lucky_ssq, {0: (v, ssq)}, 0)

@@ -132,16 +132,20 @@ def test_learn_on_left_right_seed_9_reaches_the_optimum_by_default(tmp_path):
 SEED_LR = 9
 
 
-def _whole_history(path, seed):
+def _whole_history(path, seed, final_pessimism: float = 0.5):
+    """``learn`` as it was before the per-decision default: the whole-history search, and
+    the final choice at c = 0.5 (at today's c = 1 the whole-history run of seed 9 also
+    ends at the optimum)."""
     import isreplay.learn as L
     from isreplay.api import learn_in_env
 
-    saved = L.learn.__kwdefaults__["per_decision"]
-    L.learn.__kwdefaults__["per_decision"] = False
+    kd = L.learn.__kwdefaults__
+    saved = kd["per_decision"], kd["final_pessimism"]
+    kd["per_decision"], kd["final_pessimism"] = False, final_pessimism
     try:
         res, _ = learn_in_env("isreplay/LeftRight-v0", path, "tabular", 10, seed=seed)
     finally:
-        L.learn.__kwdefaults__["per_decision"] = saved
+        kd["per_decision"], kd["final_pessimism"] = saved
     return res
 
 
