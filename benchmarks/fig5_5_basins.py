@@ -21,6 +21,7 @@ The default ten runs took 26 minutes on one core (1–3 minutes a run).
     python benchmarks/fig5_5_basins.py                    # noise 0.2 and 1.0, five starts
     python benchmarks/fig5_5_basins.py --noises 0.2 --starts 0.333 hold --workers 1
     python benchmarks/fig5_5_basins.py --quick            # noise 0.2, the uniform start, 5 steps
+    python benchmarks/fig5_5_basins.py --gradient-check 2000   # the estimate's gradient at the uniform table
 """
 
 from __future__ import annotations
@@ -57,6 +58,56 @@ def _start_logits(start: str) -> np.ndarray:
     return np.tile(np.log([(1 - h) / 2, h, (1 - h) / 2]), (7, 1))
 
 
+def exact_gradient(f, x: np.ndarray, f0: float) -> np.ndarray:
+    """Forward differences (step :data:`FD_STEP`) of ``f`` at the logits ``x``, ``f0 = f(x)``."""
+    g = np.zeros_like(x)
+    for i in range(x.shape[0]):
+        for j in range(x.shape[1]):
+            y = x.copy()
+            y[i, j] += FD_STEP
+            g[i, j] = (f(y) - f0) / FD_STEP
+    return g
+
+
+def gradient_check(noise: float, n_trials: int, seed: int = 0) -> dict:
+    """At the uniform table: the gradient in the rows' logits of the normalised estimate
+    (eq. 2.2) from ``n_trials`` of its own trials, against the exact one; their cosine."""
+    import warnings
+
+    from isreplay.data import TrialBatch
+    from isreplay.estimators import ReplayData
+    from isreplay.policies import TabularPolicy
+    from isreplay.search import EstimateObjective, NaturalCoordinates
+    from isreplay.simulate import run_trials
+    from isreplay.worlds import make_env
+    from isreplay.worlds.market_exact import market_exact
+
+    t0 = time.time()
+    env = make_env(C.MARKET, {"noise": noise})
+    x = _start_logits("0.333")
+    table = TabularPolicy(_probs(x))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        trials = run_trials(env, table, n_trials, seed=seed)
+    data = ReplayData(TrialBatch.from_trials(trials, 3, 7, ("profit",)), [table], np.zeros(n_trials, int))
+    value, g_theta = EstimateObjective(data, table, 0, True)(table.params)
+    nat = NaturalCoordinates(table.constraints(FLOOR))
+    g_est = nat.grad(nat.to_z(table.params), g_theta).reshape(7, 3)
+
+    def f(logits):
+        return market_exact(TabularPolicy(_probs(logits)), noise, tol=CHAIN_TOL).profit
+
+    f0 = f(x)
+    g_ex = exact_gradient(f, x, f0)
+    # a softmax row's logits move only up to a constant: compare with each row centred
+    g_est, g_ex = g_est - g_est.mean(axis=1, keepdims=True), g_ex - g_ex.mean(axis=1, keepdims=True)
+    cos = float((g_est * g_ex).sum() / (np.linalg.norm(g_est) * np.linalg.norm(g_ex)))
+    return {"noise": noise, "trials": n_trials, "estimate": float(value), "exact": float(f0), "cosine": cos,
+            "estimate_gradient": g_est.tolist(), "exact_gradient": g_ex.tolist(),
+            "exact_prefers": C.table_label(g_ex), "estimate_prefers": C.table_label(g_est),
+            "seconds": time.time() - t0}
+
+
 def ascend(noise: float, start: str, max_steps: int = MAX_STEPS) -> dict:
     from isreplay.policies import TabularPolicy
     from isreplay.worlds.market import threshold_policy
@@ -75,12 +126,7 @@ def ascend(noise: float, start: str, max_steps: int = MAX_STEPS) -> dict:
         values.append(f0)
         if len(values) > 5 and values[-1] - values[-6] < TOL:
             break
-        g = np.zeros_like(x)
-        for i in range(x.shape[0]):
-            for j in range(x.shape[1]):
-                y = x.copy()
-                y[i, j] += FD_STEP
-                g[i, j] = (f(y) - f0) / FD_STEP
+        g = exact_gradient(f, x, f0)
         m, v = 0.9 * m + 0.1 * g, 0.999 * v + 0.001 * g * g
         x = x + LR * (m / (1 - 0.9 ** (it + 1))) / (np.sqrt(v / (1 - 0.999 ** (it + 1))) + 1e-8)
     p = _probs(x)
@@ -103,9 +149,25 @@ def main(argv=None) -> int:
     p.add_argument("--starts", nargs="+", default=list(STARTS),
                    help="hold probabilities h in (0, 1), or 'hold' (default: %(default)s)")
     p.add_argument("--max-steps", type=int, default=MAX_STEPS, help="ascent steps at most (default %(default)s)")
+    p.add_argument("--gradient-check", type=int, default=None, metavar="N",
+                   help="instead of the ascents: at the uniform table, the eq. 2.2 gradient from N of its trials "
+                        "against the exact gradient, per noise")
     p.add_argument("--quick", action="store_true", help="noise 0.2, the uniform start, 5 steps")
     p.add_argument("--workers", type=int, default=C.MAX_WORKERS)
     a = p.parse_args(argv)
+    if a.gradient_check is not None:
+        if a.gradient_check < 2 or any(not n >= 0 for n in a.noises):
+            p.error("--gradient-check needs at least 2 trials and --noises at least 0")
+        t0 = time.time()
+        checks = [gradient_check(n, a.gradient_check) for n in a.noises]
+        H.print_table(["noise", "trials", "estimate", "exact", "cosine", "estimate prefers", "exact prefers", "s"],
+                      [[f"{r['noise']:g}", str(r["trials"]), f"{r['estimate']:.2f}", f"{r['exact']:.2f}",
+                        f"{r['cosine']:.3f}", r["estimate_prefers"], r["exact_prefers"], f"{r['seconds']:.0f}"]
+                       for r in checks],
+                      title="Market-v0, uniform table: eq. 2.2 gradient (its own trials) vs exact, in the rows' logits")
+        path = H.write_json({"gradient_checks": checks}, Path(a.out) / "fig5_5_gradient_check.json")
+        print(f"wrote {path}; {time.time() - t0:.0f} s")
+        return 0
     for s in a.starts:
         try:
             ok = s == "hold" or 0 < float(s) < 1

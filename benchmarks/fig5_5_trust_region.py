@@ -41,7 +41,8 @@ import fig5_common as C  # noqa: E402
 MUST_SHOW_GAP = 2.0
 
 
-def learn(noise: float, seed: int, n_trials: int, batch: int, radius: float, decay: float) -> dict:
+def learn(noise: float, seed: int, n_trials: int, batch: int, radius: float, decay: float,
+          floor: float | None = None) -> dict:
     from isreplay.api import learn_in_env
     from isreplay.worlds.market_exact import market_exact
 
@@ -49,7 +50,7 @@ def learn(noise: float, seed: int, n_trials: int, batch: int, radius: float, dec
     with tempfile.TemporaryDirectory(prefix="isreplay-tr-") as d, warnings.catch_warnings():
         warnings.simplefilter("ignore")
         result, _ = learn_in_env(C.MARKET, Path(d) / "store", "tabular", n_trials, env_kwargs={"noise": noise},
-                                 seed=seed, trust_radius=radius, trust_decay=decay, batch=batch)
+                                 seed=seed, trust_radius=radius, trust_decay=decay, batch=batch, floor=floor)
     final = result.best
     return {"noise": noise, "seed": seed, "trials": result.n_trials, "estimate": result.best_estimate,
             "exact": market_exact(final, noise).profit, "table": C.table_label(final.params),
@@ -70,6 +71,8 @@ def main(argv=None) -> int:
     p.add_argument("--decay", type=float, default=50.0,
                    help="--trust-decay D: the radius after k tables is radius·√(D/(D + k)) (default %(default)s); "
                         "0: constant")
+    p.add_argument("--floor", type=float, default=None,
+                   help="learn --floor: the least probability of every table entry (default: the CLI's, 1e-3)")
     p.add_argument("--quick", action="store_true", help="noise 0.2, seed 0, 200 trials")
     p.add_argument("--workers", type=int, default=C.MAX_WORKERS)
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "out"))
@@ -80,8 +83,10 @@ def main(argv=None) -> int:
         p.error("--trials and --batch must be at least 1, --radius positive and --decay at least 0")
     if any(not n >= 0 for n in a.noises) or any(s < 0 for s in a.seeds):
         p.error("--noises and --seeds must be at least 0")
+    if a.floor is not None and not 0 < a.floor < 1 / 3:
+        p.error("--floor must lie in (0, 1/3): a table row has three entries")
     t0 = time.time()
-    jobs = [(n, s, a.trials, a.batch, a.radius, a.decay) for n in a.noises for s in a.seeds]
+    jobs = [(n, s, a.trials, a.batch, a.radius, a.decay, a.floor) for n in a.noises for s in a.seeds]
     runs = C.run_all(jobs, a.workers, fn=_job)
     C.add_gaps(runs, "exact")
     rows = []
@@ -91,12 +96,13 @@ def main(argv=None) -> int:
                      f"{k} {b:.2f}", f"{r['gap']:.2f}", f"{r['seconds']:.0f}"])
     H.print_table(["noise", "seed", "estimate", "exact", "table (imbalance -3..3)", "best threshold", "gap", "s"],
                   rows, title=f"Market-v0 table, learn --trust-radius {a.radius} --batch {a.batch} --trust-decay {a.decay:g} "
-                              f"--trials {a.trials}")
+                              f"--trials {a.trials}" + ("" if a.floor is None else f" --floor {a.floor:g}"))
     for n in a.noises:
         got = [r for r in runs if r["noise"] == n]
         print(f"noise {n:g}: within {MUST_SHOW_GAP:g} of the best threshold on "
               f"{sum(r['gap'] <= MUST_SHOW_GAP for r in got)}/{len(got)} seeds")
-    path = H.write_json({"runs": runs, "batch": a.batch, "radius": a.radius, "decay": a.decay, "trials": a.trials},
+    path = H.write_json({"runs": runs, "batch": a.batch, "radius": a.radius, "decay": a.decay, "trials": a.trials,
+                         "floor": a.floor},
                         Path(a.out) / "fig5_5_trust_region.json")
     print(f"wrote {path}; {time.time() - t0:.0f} s")
     return 0
