@@ -700,7 +700,7 @@ def learn(
     constraint_pessimism: ConstraintPessimismOpt = None,
     trust_radius: Annotated[Optional[float], typer.Option("--trust-radius", min=0.0, help="One-source greedy learning: instead of the search over the whole class, small normalised gradient steps (0.1) from the last policy run, within this radius of it in natural coordinates (each distribution's logits; Boltzmann weights as they are), shrinking as R·sqrt(D/(D + k/B)) after k stored trials (D: --trust-decay, B: --batch); --out is that step on the final store. Off by default.")] = None,
     trust_decay: Annotated[Optional[float], typer.Option("--trust-decay", min=0.0, help="--trust-radius: D of the shrink (default 50; 0: a constant radius).")] = None,
-    batch: Annotated[int, typer.Option("--batch", min=1, help="Trials run of each chosen policy (the search runs before every B-th trial of the store).")] = 1,
+    batch: Annotated[int, typer.Option("--batch", min=1, help="One-source greedy learning: trials run of each chosen policy (the search runs before every B-th trial of the store; the stopping rule counts searches).")] = 1,
     step_size: Annotated[float, typer.Option("--step-size", min=0.0, help="REINFORCE and SARSA: initial step size α₀.")] = 0.01,
     step_decay: Annotated[float, typer.Option("--step-decay", min=0.0, help="REINFORCE and SARSA: α_t = α₀ / (1 + decay·t).")] = 0.0,
     baseline: Annotated[Optional[float], typer.Option("--baseline", min=0.0, max=1.0, help="REINFORCE: decay of the moving-average return baseline (omit with --no-baseline).")] = 0.9,
