@@ -217,9 +217,10 @@ def _stalled(data: ReplayData, source: int, estimate: float | None, window: int)
 #: --trials n --out, judged exactly): left-right, ≥ 95 % of the optimum on seeds 0-9 /
 #: 100-139, c = 1 and c = 0.5 alike: 10/10, 38/40 at n = 10; 10/10, 39/40 at 20; 10/10,
 #: 39/40 at 30; 10/10, 40/40 at 50. The tiger (2-state controllers, 100 trials, seeds
-#: 0-9): c = 1 gives -11.90, -11.66, -11.77, -11.76, -18.39, -9.33, -10.88, -13.70,
-#: -3.66, -14.30; c = 0.5 the same but -219.59 on seed 2 (a controller estimated at +39
-#: on ESS 2.5), -9.18 on 5 and -3.36 on 8; c = 1.5 and 2 lose up to 2.6 elsewhere.
+#: 0-9, benchmarks/tiger_options.py): c = 1 gives -11.90, -11.66, -11.77, -11.76, -18.39,
+#: -9.75, -10.88, -13.70, -3.66, -14.30 (mean -11.78); c = 0.5 the same but -219.59 on
+#: seed 2 (a controller estimated at +39 on ESS 2.5) and -3.36 on 8 (mean -32.53);
+#: c = 1.5 and 2, re-choosing on the stores of seeds 0-4, lose up to 2.6 elsewhere.
 #: (With the whole-history search, c = 0.5 was chosen: c = 1 and 2 gave 7/10 at n = 10.)
 FINAL_PESSIMISM = 1.0
 #: Single-source greedy learning (``learn`` without a chooser, normalised) searches, and
