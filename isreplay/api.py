@@ -929,11 +929,12 @@ def estimate_support(store: Store, policy: Policy, normalized: bool = True) -> d
     ``None`` where every weight is zero), the largest weight's share of the total, and the
     estimator's notes (low effective sample size, support violations). ``learn`` reports
     it for the policy ``--out`` writes: a greedy choice can rest on one lucky trial."""
+    from isreplay.estimators import _finite_or_none
+
     est = MixtureEstimator(normalized).estimate(policy, store.load())
-    first = next(iter(est.sources.values()), None)
-    finite = lambda v: float(v) if v is not None and np.isfinite(v) else None  # noqa: E731
-    return {"ess": None if first is None or est.degenerate else finite(first.ess),
-            "max_weight_share": None if first is None or est.degenerate else finite(first.max_weight_share),
+    first = None if est.degenerate else next(iter(est.sources.values()), None)
+    return {"ess": None if first is None else _finite_or_none(first.ess),
+            "max_weight_share": None if first is None else _finite_or_none(first.max_weight_share),
             "notes": est.notes()}
 
 

@@ -643,7 +643,7 @@ class Store:
             self._known_policies[pid] = want
             return pid
         table = pa.table(
-            {"policy_id": [pid], "spec": [None if spec is None else canonical_spec(spec)], "created_at": [_now()]},
+            {"policy_id": [pid], "spec": [want], "created_at": [_now()]},
             schema=POLICY_SCHEMA,
         )
         self.policies_dir.mkdir(exist_ok=True)
