@@ -534,7 +534,8 @@ def min_norm_direction(grads: np.ndarray) -> np.ndarray:
 #: Largest step of the joint climb (fig 4.1's η). 0.5 overshot into the corner of the
 #: floor on a covered cooperate store (tests/test_multi.py's, seed 2): the climb stalled at
 #: the 0.5/0.5 mixture's (13.9, 14.0) where the cooperative direction gains 0.03 per unit
-#: step; with 0.1, 6 of 6 such stores reach ≥ 18 on both sources.
+#: step; with 0.1, 6 of 6 such stores (that one and five built alike from other seeds, a
+#: scratch check) reach ≥ 18 on both sources; the test keeps the first.
 JOINT_ETA = 0.1
 
 
