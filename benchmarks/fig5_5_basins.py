@@ -22,6 +22,17 @@ The default ten runs took 26 minutes on one core (1–3 minutes a run).
     python benchmarks/fig5_5_basins.py --noises 0.2 --starts 0.333 hold --workers 1
     python benchmarks/fig5_5_basins.py --quick            # noise 0.2, the uniform start, 5 steps
     python benchmarks/fig5_5_basins.py --gradient-check 2000   # the estimate's gradient at the uniform table
+    python benchmarks/fig5_5_basins.py --geometry              # the trust region's step rule, exactly
+
+``--geometry``: from the uniform table, exact ascent with the step rule of ``learn
+--trust-radius`` (:func:`isreplay.search.trust_region_ascent`), normalised steps of 0.1
+in the rows' logits for ``--max-steps`` steps (default 100 here), two ways: ``whole``,
+one normalised step for the whole table (what the trust region does), and ``row``, each
+row's logits along their own normalised gradient. Printed: where each ends, as above.
+The whole-table step lets the rows where moving the quote clearly pays set the pace,
+and at noise 1.0 the rows at imbalance ±1 keep their early sign (move) and end at
+−42.97; row by row they turn back to holding (−29.95, k = 2). In ``learn`` the row-by-row
+step did not hold both noises (README, fig 5.5 row): rarely visited rows step on noise.
 """
 
 from __future__ import annotations
@@ -138,7 +149,39 @@ def ascend(noise: float, start: str, max_steps: int = MAX_STEPS) -> dict:
             "max_prob_min": float(p.max(axis=1).min()), "seconds": time.time() - t0}
 
 
+def geometry_ascent(noise: float, mode: str, steps: int = 100, step: float = 0.1) -> dict:
+    """Exact ascent from the uniform table with normalised steps of ``step`` in the rows'
+    logits: ``row`` each row along its own normalised gradient, ``whole`` the table's."""
+    from isreplay.policies import TabularPolicy
+    from isreplay.worlds.market_exact import market_exact
+
+    def f(logits):
+        return market_exact(TabularPolicy(_probs(logits)), noise, tol=CHAIN_TOL).profit
+
+    t0 = time.time()
+    x = _start_logits("0.333")
+    first = market_exact(TabularPolicy(_probs(x)), noise)
+    for _ in range(steps):
+        g = exact_gradient(f, x, f(x))
+        norm = np.linalg.norm(g, axis=1, keepdims=True) if mode == "row" else np.linalg.norm(g)
+        x = x + step * g / np.maximum(norm, 1e-300)
+    p = _probs(x)
+    end = market_exact(TabularPolicy(p), noise)
+    return {"noise": noise, "start": f"uniform, {mode}", "start_profit": first.profit, "start_std": first.std,
+            "end_profit": end.profit, "end_table": C.table_label(p), "equals": _equals(p), "steps": steps,
+            "hold_at_pm1": [float(p[2, 1]), float(p[4, 1])], "logits": x.tolist(), "seconds": time.time() - t0}
+
+
+def _equals(p: np.ndarray) -> str | None:
+    from isreplay.worlds.market import threshold_policy
+
+    label = C.table_label(p)
+    return next((f"k={k}" for k in (1, 2, 3) if C.table_label(threshold_policy(k).params) == label), None)
+
+
 def _job(args):
+    if args[1] in ("row", "whole"):
+        return geometry_ascent(*args)
     return ascend(*args)
 
 
@@ -148,10 +191,14 @@ def main(argv=None) -> int:
     p.add_argument("--noises", type=float, nargs="+", default=[0.2, 1.0])
     p.add_argument("--starts", nargs="+", default=list(STARTS),
                    help="hold probabilities h in (0, 1), or 'hold' (default: %(default)s)")
-    p.add_argument("--max-steps", type=int, default=MAX_STEPS, help="ascent steps at most (default %(default)s)")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help=f"ascent steps at most (default {MAX_STEPS}; 100 with --geometry)")
     p.add_argument("--gradient-check", type=int, default=None, metavar="N",
                    help="instead of the ascents: at the uniform table, the eq. 2.2 gradient from N of its trials "
                         "against the exact gradient, per noise")
+    p.add_argument("--geometry", action="store_true",
+                   help="instead: exact ascent from the uniform table with the trust region's step rule, "
+                        "row by row and for the whole table (--max-steps, default 100)")
     p.add_argument("--quick", action="store_true", help="noise 0.2, the uniform start, 5 steps")
     p.add_argument("--workers", type=int, default=C.MAX_WORKERS)
     a = p.parse_args(argv)
@@ -168,7 +215,11 @@ def main(argv=None) -> int:
         path = H.write_json({"gradient_checks": checks}, Path(a.out) / "fig5_5_gradient_check.json")
         print(f"wrote {path}; {time.time() - t0:.0f} s")
         return 0
-    for s in a.starts:
+    if a.max_steps is None:
+        a.max_steps = 100 if a.geometry else MAX_STEPS
+    if a.geometry:
+        a.starts = ["row", "whole"]
+    for s in ([] if a.geometry else a.starts):
         try:
             ok = s == "hold" or 0 < float(s) < 1
         except ValueError:
@@ -191,8 +242,11 @@ def main(argv=None) -> int:
                      f"{r['gap']:.2f}", str(r["steps"])])
     H.print_table(["noise", "start h", "start profit", "ascent ends", "table (imbalance -3..3)", "equals",
                    "best threshold", "gap", "steps"], rows,
-                  title="Market-v0 table: projected exact gradient ascent from each start (floor 1e-3)")
-    path = H.write_json({"runs": runs, "floor": FLOOR, "lr": LR, "tol": TOL}, Path(a.out) / "fig5_5_basins.json")
+                  title=("Market-v0 table: exact ascent from the uniform table, normalised steps of 0.1 by row / whole "
+                         "(floor 1e-3)" if a.geometry else
+                         "Market-v0 table: projected exact gradient ascent from each start (floor 1e-3)"))
+    name = "fig5_5_geometry.json" if a.geometry else "fig5_5_basins.json"
+    path = H.write_json({"runs": runs, "floor": FLOOR, "lr": LR, "tol": TOL}, Path(a.out) / name)
     print(f"wrote {path}; {time.time() - t0:.0f} s")
     return 0
 

@@ -43,3 +43,20 @@ def test_peers_contenders_equal_the_library_estimate(tmp_path):
     assert a.counts.sum() == 300 * 30 and np.all(a.counts.sum(axis=1) == 30)
     exe, note = peers.scope_available(str(tmp_path / "no-python"))
     assert exe is None and "no interpreter" in note
+
+
+def test_basins_geometry_steps_row_by_row_or_for_the_whole_table():
+    """fig5_5_basins.py --geometry: one exact step from the uniform table moves each
+    row's logits 0.1 (``row``), or the whole table's 0.1 (``whole``), uphill."""
+    import fig5_5_basins as B
+
+    start = B._start_logits("0.333")
+    for mode in ("row", "whole"):
+        r = B.geometry_ascent(0.2, mode, steps=1)
+        d = np.asarray(r["logits"]) - start
+        norms = np.linalg.norm(d, axis=1)
+        if mode == "row":
+            np.testing.assert_allclose(norms, 0.1, rtol=1e-9)
+        else:
+            assert np.linalg.norm(d) == pytest.approx(0.1, rel=1e-9) and norms.max() < 0.1
+        assert r["end_profit"] > r["start_profit"]
