@@ -199,7 +199,7 @@ def main(argv=None) -> int:
     p.add_argument("--geometry", action="store_true",
                    help="instead: exact ascent from the uniform table with the trust region's step rule, "
                         "row by row and for the whole table (--max-steps, default 100)")
-    p.add_argument("--quick", action="store_true", help="noise 0.2, the uniform start, 5 steps")
+    p.add_argument("--quick", action="store_true", help="noise 0.2, the uniform start, 5 steps (with --geometry: both step rules)")
     p.add_argument("--workers", type=int, default=C.MAX_WORKERS)
     a = p.parse_args(argv)
     if a.gradient_check is not None:
@@ -229,7 +229,9 @@ def main(argv=None) -> int:
     if any(not n >= 0 for n in a.noises) or a.max_steps < 1:
         p.error("--noises must be at least 0 and --max-steps at least 1")
     if a.quick:
-        a.noises, a.starts, a.max_steps = [0.2], ["0.333"], 5
+        a.noises, a.max_steps = [0.2], 5
+        if not a.geometry:
+            a.starts = ["0.333"]
     t0 = time.time()
     jobs = [(n, s, a.max_steps) for n in a.noises for s in a.starts]
     runs = C.run_all(jobs, a.workers, fn=_job)
