@@ -121,7 +121,6 @@ def gradient_check(noise: float, n_trials: int, seed: int = 0) -> dict:
 
 def ascend(noise: float, start: str, max_steps: int = MAX_STEPS) -> dict:
     from isreplay.policies import TabularPolicy
-    from isreplay.worlds.market import threshold_policy
     from isreplay.worlds.market_exact import market_exact
 
     def f(logits):
@@ -142,10 +141,8 @@ def ascend(noise: float, start: str, max_steps: int = MAX_STEPS) -> dict:
         x = x + LR * (m / (1 - 0.9 ** (it + 1))) / (np.sqrt(v / (1 - 0.999 ** (it + 1))) + 1e-8)
     p = _probs(x)
     end = market_exact(TabularPolicy(p), noise)
-    label = C.table_label(p)
-    equals = next((f"k={k}" for k in (1, 2, 3) if C.table_label(threshold_policy(k).params) == label), None)
     return {"noise": noise, "start": start, "start_profit": first.profit, "start_std": first.std,
-            "end_profit": end.profit, "end_table": label, "equals": equals, "steps": len(values),
+            "end_profit": end.profit, "end_table": C.table_label(p), "equals": _equals(p), "steps": len(values),
             "max_prob_min": float(p.max(axis=1).min()), "seconds": time.time() - t0}
 
 
@@ -180,17 +177,19 @@ def _equals(p: np.ndarray) -> str | None:
 
 
 def _job(args):
-    if args[1] in ("row", "whole"):
-        return geometry_ascent(*args)
     return ascend(*args)
+
+
+def _geometry_job(args):
+    return geometry_ascent(*args)
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "out"))
     p.add_argument("--noises", type=float, nargs="+", default=[0.2, 1.0])
-    p.add_argument("--starts", nargs="+", default=list(STARTS),
-                   help="hold probabilities h in (0, 1), or 'hold' (default: %(default)s)")
+    p.add_argument("--starts", nargs="+", default=None,
+                   help=f"hold probabilities h in (0, 1), or 'hold' (default: {' '.join(STARTS)})")
     p.add_argument("--max-steps", type=int, default=None,
                    help=f"ascent steps at most (default {MAX_STEPS}; 100 with --geometry)")
     p.add_argument("--gradient-check", type=int, default=None, metavar="N",
@@ -202,6 +201,9 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="noise 0.2, the uniform start, 5 steps (with --geometry: both step rules)")
     p.add_argument("--workers", type=int, default=C.MAX_WORKERS)
     a = p.parse_args(argv)
+    if a.geometry and (a.gradient_check is not None or a.starts is not None):
+        p.error("--geometry starts from the uniform table and runs no gradient check: "
+                "drop --starts / --gradient-check")
     if a.gradient_check is not None:
         if a.gradient_check < 2 or any(not n >= 0 for n in a.noises):
             p.error("--gradient-check needs at least 2 trials and --noises at least 0")
@@ -217,8 +219,7 @@ def main(argv=None) -> int:
         return 0
     if a.max_steps is None:
         a.max_steps = 100 if a.geometry else MAX_STEPS
-    if a.geometry:
-        a.starts = ["row", "whole"]
+    a.starts = ["row", "whole"] if a.geometry else (a.starts or list(STARTS))
     for s in ([] if a.geometry else a.starts):
         try:
             ok = s == "hold" or 0 < float(s) < 1
@@ -234,7 +235,7 @@ def main(argv=None) -> int:
             a.starts = ["0.333"]
     t0 = time.time()
     jobs = [(n, s, a.max_steps) for n in a.noises for s in a.starts]
-    runs = C.run_all(jobs, a.workers, fn=_job)
+    runs = C.run_all(jobs, a.workers, fn=_geometry_job if a.geometry else _job)
     C.add_gaps(runs, "end_profit")
     rows = []
     for r in runs:
