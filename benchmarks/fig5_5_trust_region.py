@@ -13,7 +13,7 @@ For each noise and seed, what a user gets:
 
     isreplay learn isreplay/Market-v0 --store S --policy-class tabular \\
         --env-kwargs '{"noise": N}' --trials T --seed SEED --trust-radius R --batch B \\
-        [--trust-decay D] --out p.json
+        [--trust-decay D] [--trust-geometry row] --out p.json
 
 from an empty store (the uniform table; ``api.learn_in_env``, the CLI's own call), and the
 exact profit of the table it writes (``isreplay.worlds.market_exact``) against the best
@@ -23,6 +23,7 @@ within 2 (issue 16's must-show). Saved: ``fig5_5_trust_region.json`` under ``--o
     python benchmarks/fig5_5_trust_region.py              # noise 0.2 and 1.0, seeds 0-4, 4,000 trials
     python benchmarks/fig5_5_trust_region.py --quick      # noise 0.2, seed 0, 200 trials
     python benchmarks/fig5_5_trust_region.py --noises 1.0 --trials 8000 --decay 200
+    python benchmarks/fig5_5_trust_region.py --geometry row --trials 8000   # a step per row
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ MUST_SHOW_GAP = 2.0
 
 
 def learn(noise: float, seed: int, n_trials: int, batch: int, radius: float, decay: float,
-          floor: float | None = None) -> dict:
+          floor: float | None = None, geometry: str = "whole") -> dict:
     from isreplay.api import learn_in_env
     from isreplay.worlds.market_exact import market_exact
 
@@ -50,7 +51,8 @@ def learn(noise: float, seed: int, n_trials: int, batch: int, radius: float, dec
     with tempfile.TemporaryDirectory(prefix="isreplay-tr-") as d, warnings.catch_warnings():
         warnings.simplefilter("ignore")
         result, _ = learn_in_env(C.MARKET, Path(d) / "store", "tabular", n_trials, env_kwargs={"noise": noise},
-                                 seed=seed, trust_radius=radius, trust_decay=decay, batch=batch, floor=floor)
+                                 seed=seed, trust_radius=radius, trust_decay=decay, batch=batch, floor=floor,
+                                 trust_geometry=geometry)
     final = result.best
     return {"noise": noise, "seed": seed, "trials": result.n_trials, "estimate": result.best_estimate,
             "exact": market_exact(final, noise).profit, "table": C.table_label(final.params),
@@ -73,6 +75,8 @@ def main(argv=None) -> int:
                         "0: constant")
     p.add_argument("--floor", type=float, default=None,
                    help="learn --floor: the least probability of every table entry (default: the CLI's, 1e-3)")
+    p.add_argument("--geometry", choices=["whole", "row"], default="whole",
+                   help="--trust-geometry: one step for the whole table, or one per row (default %(default)s)")
     p.add_argument("--quick", action="store_true", help="noise 0.2, seed 0, 200 trials")
     p.add_argument("--workers", type=int, default=C.MAX_WORKERS)
     p.add_argument("--out", default=str(Path(__file__).resolve().parent / "out"))
@@ -86,7 +90,7 @@ def main(argv=None) -> int:
     if a.floor is not None and not 0 < a.floor < 1 / 3:
         p.error("--floor must lie in (0, 1/3): a table row has three entries")
     t0 = time.time()
-    jobs = [(n, s, a.trials, a.batch, a.radius, a.decay, a.floor) for n in a.noises for s in a.seeds]
+    jobs = [(n, s, a.trials, a.batch, a.radius, a.decay, a.floor, a.geometry) for n in a.noises for s in a.seeds]
     runs = C.run_all(jobs, a.workers, fn=_job)
     C.add_gaps(runs, "exact")
     rows = []
@@ -96,14 +100,15 @@ def main(argv=None) -> int:
                      f"{k} {b:.2f}", f"{r['gap']:.2f}", f"{r['seconds']:.0f}"])
     H.print_table(["noise", "seed", "estimate", "exact", "table (imbalance -3..3)", "best threshold", "gap", "s"],
                   rows, title=f"Market-v0 table, learn --trust-radius {a.radius} --batch {a.batch} --trust-decay {a.decay:g} "
-                              f"--trials {a.trials}" + ("" if a.floor is None else f" --floor {a.floor:g}"))
+                              f"--trust-geometry {a.geometry} --trials {a.trials}"
+                              + ("" if a.floor is None else f" --floor {a.floor:g}"))
     for n in a.noises:
         got = [r for r in runs if r["noise"] == n]
         print(f"noise {n:g}: within {MUST_SHOW_GAP:g} of the best threshold on "
               f"{sum(r['gap'] <= MUST_SHOW_GAP for r in got)}/{len(got)} seeds")
     path = H.write_json({"runs": runs, "batch": a.batch, "radius": a.radius, "decay": a.decay, "trials": a.trials,
-                         "floor": a.floor},
-                        Path(a.out) / "fig5_5_trust_region.json")
+                         "floor": a.floor, "geometry": a.geometry},
+                        Path(a.out) / f"fig5_5_trust_region{'' if a.geometry == 'whole' else '_' + a.geometry}.json")
     print(f"wrote {path}; {time.time() - t0:.0f} s")
     return 0
 

@@ -12,7 +12,9 @@ normalised search, final pessimistic choice c = 1), variance control ``--theta``
 (thesis §3.3), a pessimistic search ``--pessimism C`` (R̂ − C·σ̂·√Σw̃²) and
 ε-exploration ``--explore-floor E`` (the greedy policy run softened to every probability
 ≥ E; the search and ``--out`` keep the 1e-3 floor, which alone costs always-listening
-0.88: −10.88).
+0.88: −10.88), and small steps from the last controller run, ``--trust-radius 1
+--batch 5`` with the whole controller's step or one per distribution
+(``--trust-geometry row``).
 
 Printed: each configuration's exact values by seed, how many are ≥ −10 and > −10, and
 their mean. Saved: ``tiger_options.json`` under ``--out``. One configuration over 5
@@ -49,6 +51,8 @@ CONFIGS: dict[str, dict] = {
     "explore-floor-0.01": {"explore_floor": 0.01},
     "explore-floor-0.02": {"explore_floor": 0.02},
     "explore-floor-0.05": {"explore_floor": 0.05},
+    "trust-1-batch-5": {"trust_radius": 1.0, "batch": 5},
+    "trust-row-1-batch-5": {"trust_radius": 1.0, "batch": 5, "trust_geometry": "row"},
 }
 
 

@@ -801,6 +801,7 @@ def learn_in_env(
     trust_radius: float | None = None,
     trust_decay: float | None = None,
     batch: int = 1,
+    trust_geometry: str | None = None,
 ):
     """The live loop: optimise on the store, run one trial, append, repeat (``isreplay learn``).
 
@@ -824,12 +825,14 @@ def learn_in_env(
     :data:`isreplay.search.SEARCH_FTOL`). ``explore_floor`` and ``pessimism``: one-source
     greedy learning only, see :func:`isreplay.learn.learn` (``explore_floor``,
     ``search_pessimism``); off by default. ``trust_radius`` and ``trust_decay`` (default
-    :data:`isreplay.learn.TRUST_DECAY`): one-source greedy learning only, the trust-region
-    search of :func:`isreplay.learn.learn`; ``batch``: trials run of each chosen policy
+    :data:`isreplay.learn.TRUST_DECAY`) and ``trust_geometry`` (default ``whole``, one
+    step for the whole table; ``row``, one for each row): one-source greedy learning
+    only, the trust-region search of :func:`isreplay.learn.learn`; ``batch``: trials run of each chosen policy
     (importance-sampling learning, one source).
     """
     from isreplay.learn import (JOINT_FLOOR, SEED_STRIDE, STALL_WINDOW, TRUST_DECAY, Phase, learn, learn_phased,
                                 reinforce, source_phase_trials, source_phases)
+    from isreplay.search import TRUST_GEOMETRIES
     from isreplay.worlds import make_env
 
     check_seed(seed, n_trials, SEED_STRIDE)
@@ -866,6 +869,7 @@ def learn_in_env(
         raise PolicyError("--learner reinforce does no policy search; it takes no --search-tol")
     given = [name for name, v in (("--explore-floor", explore_floor), ("--pessimism", pessimism),
                                   ("--trust-radius", trust_radius), ("--trust-decay", trust_decay is not None),
+                                  ("--trust-geometry", trust_geometry is not None),
                                   ("--batch", batch != 1)) if v]
     if given and (learner != "is" or not chooser.simple or explore != "greedy"):
         raise PolicyError(f"{' and '.join(given)} {'applies' if len(given) == 1 else 'apply'} to one-source greedy "
@@ -879,6 +883,10 @@ def learn_in_env(
         raise PolicyError(f"--trust-radius must be a positive number, got {trust_radius}")
     if trust_decay is not None and trust_radius is None:
         raise PolicyError("--trust-decay shapes --trust-radius's shrink; give --trust-radius too")
+    if trust_geometry is not None and trust_radius is None:
+        raise PolicyError("--trust-geometry shapes --trust-radius's steps; give --trust-radius too")
+    if trust_geometry is not None and trust_geometry not in TRUST_GEOMETRIES:
+        raise PolicyError(f"unknown --trust-geometry {trust_geometry!r} ({' or '.join(TRUST_GEOMETRIES)})")
     if trust_decay is not None and not (np.isfinite(trust_decay) and trust_decay >= 0):
         raise PolicyError(f"--trust-decay must be a finite number ≥ 0, got {trust_decay}")
     if isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 1:
@@ -896,7 +904,8 @@ def learn_in_env(
                        stall_window=STALL_WINDOW if stall_window is None else stall_window,
                        search_tol=chooser.search_tol, explore_floor=explore_floor or None,
                        search_pessimism=pessimism or 0.0, batch=int(batch), trust_radius=trust_radius,
-                       trust_decay=TRUST_DECAY if trust_decay is None else trust_decay)
+                       trust_decay=TRUST_DECAY if trust_decay is None else trust_decay,
+                       trust_geometry=trust_geometry or "whole")
     else:
         if phased:
             per = phase_trials or source_phase_trials(n_trials, len(info.sources))

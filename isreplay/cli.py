@@ -508,6 +508,11 @@ class Explore(str, Enum):
     random = "random"
 
 
+class TrustGeometry(str, Enum):
+    whole = "whole"
+    row = "row"
+
+
 class Learner(str, Enum):
     is_ = "is"
     reinforce = "reinforce"
@@ -700,6 +705,7 @@ def learn(
     constraint_pessimism: ConstraintPessimismOpt = None,
     trust_radius: Annotated[Optional[float], typer.Option("--trust-radius", min=0.0, help="One-source greedy learning: instead of the search over the whole class, small normalised gradient steps (0.1) from the last policy run, within this radius of it in natural coordinates (each distribution's logits; Boltzmann weights as they are), shrinking as R·sqrt(D/(D + k/B)) after k stored trials (D: --trust-decay, B: --batch); --out is that step on the final store. Off by default.")] = None,
     trust_decay: Annotated[Optional[float], typer.Option("--trust-decay", min=0.0, help="--trust-radius: D of the shrink (default 50; 0: a constant radius).")] = None,
+    trust_geometry: Annotated[Optional[TrustGeometry], typer.Option("--trust-geometry", help="--trust-radius: 'whole' (default), one normalised step and one radius for the whole policy; 'row', one for each distribution (a table's row, a controller's distribution) and one for the other parameters, so rows whose gradient is small still move.")] = None,
     batch: Annotated[int, typer.Option("--batch", min=1, help="One-source greedy learning: trials run of each chosen policy (the search runs before every B-th trial of the store; the stopping rule counts searches).")] = 1,
     step_size: Annotated[float, typer.Option("--step-size", min=0.0, help="REINFORCE and SARSA: initial step size α₀.")] = 0.01,
     step_decay: Annotated[float, typer.Option("--step-decay", min=0.0, help="REINFORCE and SARSA: α_t = α₀ / (1 + decay·t).")] = 0.0,
@@ -726,7 +732,8 @@ def learn(
                  "--external-memory": external_memory, "--memory-states": memory_states, "--features": features,
                  "--explore random": explore is not Explore.greedy, "--explore-floor": explore_floor,
                  "--pessimism": pessimism, "--constraint-pessimism": constraint_pessimism,
-                 "--trust-radius": trust_radius, "--trust-decay": trust_decay is not None, "--batch": batch != 1}
+                 "--trust-radius": trust_radius, "--trust-decay": trust_decay is not None,
+                 "--trust-geometry": trust_geometry is not None, "--batch": batch != 1}
         _learn_sarsa(env, store, trials, seed, out, step_size, step_decay, _parse_env_kwargs(env_kwargs), as_json,
                      [k for k, v in given.items() if v])
         return
@@ -752,6 +759,7 @@ def learn(
             stall_window=stall_window, search_tol=search_tol, phase_trials=phase_trials,
             explore_floor=explore_floor, pessimism=pessimism, constraint_pessimism=constraint_pessimism,
             trust_radius=trust_radius, trust_decay=trust_decay, batch=batch,
+            trust_geometry=None if trust_geometry is None else trust_geometry.value,
         )
     d = result.to_dict(sources)
     if as_json:

@@ -545,6 +545,7 @@ def learn(
     batch: int = 1,
     trust_radius: float | None = None,
     trust_decay: float | None = TRUST_DECAY,
+    trust_geometry: str = "whole",
 ) -> LearnResult:
     """Run the importance-sampling learning loop until ``store`` holds ``n_trials`` trials.
 
@@ -601,6 +602,13 @@ def learn(
         the final store with its last trial: with one source, :func:`final_choice` with
         this c (:data:`FINAL_PESSIMISM`; ``None``: the greedy optimum of the final store);
         with ``choose``, ``choose`` on the final store.
+      trust_radius, trust_decay, trust_geometry: greedy single-source search only: each
+        search is :func:`isreplay.search.trust_region_ascent` from the last policy run,
+        within ``trust_radius``·√(D/(D + k/B)) of it after k stored trials (D
+        ``trust_decay``, B ``batch``; 0: a constant radius), its steps and radius taken
+        over the whole table or row by row (``trust_geometry``,
+        :data:`isreplay.search.TRUST_GEOMETRIES`); ``best`` is that search on the final
+        store. Off (``None``) by default.
     """
     with learner_lock(store):
         data = store.load()
@@ -631,7 +639,7 @@ def learn(
                 res = optimize_policy(d, template, source=source, normalized=normalized, theta_max=theta_max,
                                       sampled_values=values, floor=floor, ftol=search_tol,
                                       per_decision=per_decision, pessimism=search_pessimism,
-                                      start=start, radius=radius)
+                                      start=start, radius=radius, trust_geometry=trust_geometry)
             return res, values
 
         def trust_radius_at(n: int) -> float:

@@ -52,6 +52,11 @@ SEARCH_FTOL = 1e-6
 #: gradient step in natural coordinates, and the most steps one search takes (those of
 #: ``benchmarks/fig5_5_trust_region.py``'s measured runs).
 TRUST_STEP, TRUST_STEPS = 0.1, 30
+#: How :func:`trust_region_ascent` measures its steps and its radius: ``whole``, one
+#: normalised step and one ball for all coordinates; ``row``, one for each probability
+#: block (a table's row, a controller's distribution) and one for the other coordinates
+#: together, so that rows whose gradient is small still move (``--trust-geometry``).
+TRUST_GEOMETRIES = ("whole", "row")
 
 
 class ConvergenceWarning(UserWarning):
@@ -315,16 +320,25 @@ def trust_region_ascent(
     *,
     step: float = TRUST_STEP,
     max_steps: int = TRUST_STEPS,
+    geometry: str = "whole",
 ) -> AscentResult:
     """Climb ``fun`` a little from ``x0``: normalised gradient steps of length ``step`` in
     :class:`NaturalCoordinates` z, within ‖z − z₀‖ ≤ ``radius`` (a step that leaves the
     ball ends on its surface), stopping at the first step that does not raise the value
     (or that the ball leaves no room for), or after ``max_steps``. ``fun`` as for
-    :func:`conjugate_gradient_ascent` (−inf: infeasible)."""
+    :func:`conjugate_gradient_ascent` (−inf: infeasible).
+
+    ``geometry`` (:data:`TRUST_GEOMETRIES`): ``whole`` normalises the step and bounds the
+    distance over all of z; ``row`` does both for each probability block on its own and
+    for the other coordinates together, so each block with a non-zero gradient moves by
+    ``step`` and stays within ``radius`` of its start."""
     if not (np.isfinite(radius) and radius > 0):
         raise ValueError(f"the trust radius must be a positive number, got {radius}")
+    if geometry not in TRUST_GEOMETRIES:
+        raise ValueError(f"unknown trust geometry {geometry!r} ({' or '.join(TRUST_GEOMETRIES)})")
     nat = NaturalCoordinates(constraints)
     z0 = nat.to_z(constraints.project(np.asarray(x0, dtype=float)))
+    groups = _trust_groups(nat, z0.size) if geometry == "row" else [np.arange(z0.size)]
     z = z0
     f, g = fun(nat.to_theta(z), True)
     n_eval, n = 1, 0
@@ -333,15 +347,18 @@ def trust_region_ascent(
     message = "step limit reached"
     for n in range(1, max_steps + 1):
         gz = nat.grad(z, g)
-        norm = float(np.linalg.norm(gz))
-        if not (np.isfinite(norm) and norm > 1e-14):
+        if not np.all(np.isfinite(gz)) or float(np.linalg.norm(gz)) <= 1e-14:
             message = "gradient is zero"
             break
-        nxt = z + step * gz / norm
-        d = nxt - z0
-        dn = float(np.linalg.norm(d))
-        if dn > radius:
-            nxt = z0 + d * (radius / dn)
+        nxt = z.copy()
+        for idx in groups:
+            norm = float(np.linalg.norm(gz[idx]))
+            if norm <= 1e-14:
+                continue
+            moved = z[idx] + step * gz[idx] / norm
+            d = moved - z0[idx]
+            dn = float(np.linalg.norm(d))
+            nxt[idx] = z0[idx] + d * (radius / dn) if dn > radius else moved
         if np.linalg.norm(nxt - z) <= 1e-9 * step:
             message = "on the trust region's surface"
             break
@@ -352,6 +369,18 @@ def trust_region_ascent(
             break
         z, f, g = nxt, float(f2), g2
     return AscentResult(nat.to_theta(z), float(f), n, n_eval, True, message)
+
+
+def _trust_groups(nat: NaturalCoordinates, size: int) -> list[np.ndarray]:
+    """The coordinate groups of the ``row`` geometry: each probability block, then every
+    other coordinate together (if any)."""
+    groups = [np.arange(a, b) for a, b in nat.blocks]
+    rest = np.ones(size, dtype=bool)
+    for a, b in nat.blocks:
+        rest[a:b] = False
+    if rest.any():
+        groups.append(np.flatnonzero(rest))
+    return groups
 
 
 def _line_search(value, x, f0, d, c: Constraints, step, scale, tol):
@@ -820,6 +849,7 @@ def optimize_policy(
     per_decision: bool = False,
     pessimism: float = 0.0,
     radius: float | None = None,
+    trust_geometry: str = "whole",
 ) -> SearchResult:
     """Greedy search (§2.6) of ``template``'s class on the estimate of one source.
 
@@ -831,7 +861,7 @@ def optimize_policy(
     per-decision normalised estimate (``normalized`` is then ignored; Σ w̃² is the worst
     step's, :class:`isreplay.per_decision.PerDecisionEstimator`). ``radius``: instead, a
     few small steps from ``start`` (which must then be given) within that radius of it
-    in natural coordinates (:func:`trust_region_ascent`).
+    in natural coordinates (:func:`trust_region_ascent`, with ``trust_geometry``).
     """
     if radius is not None and start is None:
         raise EstimationError("a trust-region search needs the policy it starts from (start=...)")
@@ -883,7 +913,7 @@ def optimize_policy(
                             start_label, reused_sampled_policy=True)
     x0 = constraints.project(start.params)
     if radius is not None:
-        res = trust_region_ascent(objective, x0, constraints, radius)
+        res = trust_region_ascent(objective, x0, constraints, radius, geometry=trust_geometry)
         best = template.with_params(res.theta)
         return SearchResult(best, estimator.estimate(best, data), res.value, res.converged, res.n_iterations,
                             res.n_evaluations, res.message, start_label)

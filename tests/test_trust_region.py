@@ -13,7 +13,8 @@ import pytest
 from isreplay.api import store_info_for_env
 from isreplay.learn import TRUST_DECAY, learn
 from isreplay.policies import BoltzmannPolicy, TabularPolicy
-from isreplay.search import EstimateObjective, NaturalCoordinates, optimize_policy, trust_region_ascent
+from isreplay.policies.base import Constraints
+from isreplay.search import TRUST_GEOMETRIES, EstimateObjective, NaturalCoordinates, optimize_policy, trust_region_ascent
 from isreplay.store import Store
 from isreplay.worlds import make_env
 from tests.test_learn_options import _cli
@@ -87,6 +88,73 @@ def test_ascent_stays_in_the_ball_and_climbs_to_the_maximum():
         trust_region_ascent(fun, x0, c, 0.0)
 
 
+def _row_dists(nat: NaturalCoordinates, a: np.ndarray, b: np.ndarray) -> list[float]:
+    """‖z(a) − z(b)‖ over each probability block on its own (centred as in :func:`_dist`)."""
+    d = nat.to_z(np.asarray(a, dtype=float)) - nat.to_z(np.asarray(b, dtype=float))
+    return [float(np.linalg.norm(d[lo:hi] - d[lo:hi].mean())) for lo, hi in nat.blocks]
+
+
+def test_row_geometry_moves_every_row_by_one_step_where_the_whole_table_moves_one_row():
+    """A linear f whose gradient is 1000 times larger on row 0 than on rows 1 and 2: one
+    step of the ``whole`` geometry moves the table by ``step`` in all, almost all of it in
+    row 0; one step of ``row`` moves each row by ``step`` (its own normalised gradient),
+    uphill in each row; over many steps each row stays within the radius of its start."""
+    pol = TabularPolicy.uniform(3, 3)
+    c = pol.constraints(1e-3)
+    nat = NaturalCoordinates(c)
+    slope = np.array([1000.0, 0.0, -1000.0, 1.0, -1.0, 0.0, 0.0, 2.0, 1.0])
+
+    def fun(theta, need_grad=True):
+        return float(slope @ theta), slope.copy()
+
+    x0 = c.project(pol.params)
+    whole = trust_region_ascent(fun, x0, c, 5.0, step=0.1, max_steps=1)
+    row = trust_region_ascent(fun, x0, c, 5.0, step=0.1, max_steps=1, geometry="row")
+    assert _dist(nat, whole.theta, x0) == pytest.approx(0.1, rel=1e-9)
+    dw = _row_dists(nat, whole.theta, x0)
+    assert dw[0] == pytest.approx(0.1, rel=1e-5) and max(dw[1:]) < 1e-3 * 0.1
+    np.testing.assert_allclose(_row_dists(nat, row.theta, x0), [0.1, 0.1, 0.1], rtol=1e-9)
+    for lo, hi in nat.blocks:  # each row's step is uphill for that row
+        assert slope[lo:hi] @ (row.theta[lo:hi] - x0[lo:hi]) > 0
+    far = trust_region_ascent(fun, x0, c, 0.35, step=0.1, max_steps=50, geometry="row")
+    dr = _row_dists(nat, far.theta, x0)
+    assert max(dr) <= 0.35 + 1e-9 and min(dr) == pytest.approx(0.35, rel=1e-9)  # every row reached its surface
+    assert far.value > row.value > fun(x0)[0]
+
+
+def test_row_geometry_keeps_the_coordinates_outside_blocks_as_one_group():
+    """A box coordinate beside a probability block: ``row`` normalises the block's step
+    and the box coordinates' step each on its own."""
+    c = Constraints(blocks=((0, 2),), floor=1e-3, low=np.array([1e-3, 1e-3, -5.0, -5.0]),
+                    high=np.array([1.0, 1.0, 5.0, 5.0]))
+    nat = NaturalCoordinates(c)
+    slope = np.array([3.0, -3.0, 0.001, 0.002])
+    x0 = np.array([0.5, 0.5, 0.0, 0.0])
+    r = trust_region_ascent(lambda t, g=True: (float(slope @ t), slope.copy()), x0, c, 5.0, step=0.1, max_steps=1,
+                            geometry="row")
+    assert _row_dists(nat, r.theta, x0)[0] == pytest.approx(0.1, rel=1e-9)
+    assert np.linalg.norm(r.theta[2:] - x0[2:]) == pytest.approx(0.1, rel=1e-9)
+    with pytest.raises(ValueError, match="unknown trust geometry 'diag'"):
+        trust_region_ascent(lambda t, g=True: (0.0, slope), x0, c, 1.0, geometry="diag")
+    assert TRUST_GEOMETRIES == ("whole", "row")
+
+
+def test_learn_by_rows_keeps_each_row_within_the_radius_of_the_last_table(tmp_path):
+    env = make_env(LR)
+    store = Store.create(tmp_path / "s", store_info_for_env(env, LR, {}, None))
+    template = TabularPolicy.uniform(2, 2)
+    r, B = 0.4, 4
+    res = learn(env, store, template, 24, seed=0, batch=B, trust_radius=r, trust_geometry="row")
+    its = res.iterations
+    nat = NaturalCoordinates(template.constraints())
+    moved = 0.0
+    for b in range(1, 24 // B):
+        dr = _row_dists(nat, its[b * B].policy.params, its[(b - 1) * B].policy.params)
+        assert max(dr) <= r * np.sqrt(TRUST_DECAY / (TRUST_DECAY + b)) + 1e-9, (b, dr)
+        moved += sum(dr)
+    assert moved > 0
+
+
 def test_optimize_policy_with_a_radius_needs_a_start_and_keeps_to_it():
     data, rng = _ragged_data(_tab)
     start = _tab(rng)
@@ -137,6 +205,9 @@ def test_learn_continues_from_the_stored_last_policy(tmp_path):
     (["--trust-radius", "0"], "--trust-radius must be a positive number"),
     (["--trust-radius", "0.2", "--explore", "random"], "--trust-radius applies to one-source greedy learning"),
     (["--batch", "5", "--learner", "reinforce"], "--batch applies to one-source greedy learning"),
+    (["--trust-geometry", "row"], "--trust-geometry shapes --trust-radius's steps; give --trust-radius too"),
+    (["--trust-radius", "0.2", "--trust-geometry", "row", "--learner", "reinforce"],
+     "--trust-radius and --trust-geometry apply to one-source greedy learning"),
 ])
 def test_cli_refuses_trust_options_where_they_do_not_apply(capsys, tmp_path, extra, needle):
     code, _, err = _cli(capsys, ["learn", LR, "--store", tmp_path / "s", "--policy-class", "tabular", "--trials", "3",
@@ -157,6 +228,13 @@ def test_cli_learn_with_a_trust_region_writes_its_step(capsys, tmp_path):
     ids = pq.read_table(tmp_path / "s" / "trials", columns=["policy_id"])["policy_id"].to_pylist()
     assert len(ids) == 12 and all(ids[k] == ids[k - k % 3] for k in range(12))  # one policy per batch of 3
     assert json.loads(out.read_text())["class"] == "tabular"
+
+
+def test_cli_names_the_trust_geometries_it_takes(capsys, tmp_path):
+    code, _, err = _cli(capsys, ["learn", LR, "--store", tmp_path / "s", "--policy-class", "tabular", "--trials", "3",
+                                 "--trust-radius", "0.2", "--trust-geometry", "diag"])
+    assert code == 2 and "'diag' is not one of 'whole', 'row'" in " ".join(err.split()), err
+    assert not (tmp_path / "s").exists()
 
 
 @pytest.mark.slow
