@@ -17,12 +17,14 @@ normalised search, final pessimistic choice c = 1), variance control ``--theta``
 (``--trust-geometry row``).
 
 Printed: each configuration's exact values by seed, how many are ≥ −10 and > −10, and
-their mean. Saved: ``tiger_options.json`` under ``--out``. One configuration over 5
-seeds takes 2-4 minutes on one core.
+their mean. Saved: ``tiger_options.json`` (``tiger_trust_grid.json`` with
+``--trust-grid``) under ``--out``. One configuration over 5 seeds takes 2-4 minutes on
+one core (a trust-region one, about 12 s).
 
     python benchmarks/tiger_options.py                       # every configuration, seeds 0-4
     python benchmarks/tiger_options.py --quick               # two configurations, seed 0, 20 trials
     python benchmarks/tiger_options.py --configs defaults explore-floor-0.02 --seeds 5 6 7 8 9
+    python benchmarks/tiger_options.py --trust-grid          # 24 trust-region settings, ~5 min
 """
 
 from __future__ import annotations
@@ -54,24 +56,32 @@ CONFIGS: dict[str, dict] = {
     "trust-1-batch-5": {"trust_radius": 1.0, "batch": 5},
     "trust-row-1-batch-5": {"trust_radius": 1.0, "batch": 5, "trust_geometry": "row"},
 }
+#: ``--trust-grid``: ``--trust-radius R --batch B [--trust-geometry row]`` over these.
+TRUST_GRID = {f"trust-{geo}-{r:g}-batch-{b}": {"trust_radius": r, "batch": b, "trust_geometry": geo}
+              for geo in ("row", "whole") for r in (0.3, 0.5, 1.0, 2.0) for b in (1, 5, 10)}
 
 
 def main(argv=None) -> int:
     p = H.base_parser(__doc__.splitlines()[0], runs=5, trials=100)
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="seeds (default 0..runs-1)")
     p.add_argument("--configs", nargs="+", choices=list(CONFIGS), default=list(CONFIGS))
+    p.add_argument("--trust-grid", action="store_true",
+                   help="instead of --configs: --trust-radius 0.3, 0.5, 1, 2 × --batch 1, 5, 10 × both geometries")
     p.add_argument("--quick", action="store_true", help="defaults and explore-floor-0.02, seed 0, 20 trials")
     a = p.parse_args(argv)
+    configs = TRUST_GRID if a.trust_grid else CONFIGS
+    if a.trust_grid:
+        a.configs = list(TRUST_GRID)
     if a.quick:
-        a.configs, a.seeds, a.trials = ["defaults", "explore-floor-0.02"], [0], 20
+        configs, a.configs, a.seeds, a.trials = CONFIGS, ["defaults", "explore-floor-0.02"], [0], 20
     seeds = a.seeds if a.seeds is not None else list(range(a.runs))
     t0 = time.time()
     rows, out = [], {}
     for name in a.configs:
         t1 = time.time()
-        got = H.cli_readings(WORLD, "fsc", seeds, [a.trials], workers=a.workers, memory_states=2, **CONFIGS[name])
+        got = H.cli_readings(WORLD, "fsc", seeds, [a.trials], workers=a.workers, memory_states=2, **configs[name])
         vals = [got[s][a.trials] for s in seeds]
-        out[name] = {"options": CONFIGS[name], "values": dict(zip(seeds, vals)), "seconds": time.time() - t1}
+        out[name] = {"options": configs[name], "values": dict(zip(seeds, vals)), "seconds": time.time() - t1}
         rows.append([name, " ".join(f"{v:.2f}" for v in vals), f"{sum(v >= ALWAYS_LISTEN for v in vals)}/{len(vals)}",
                      f"{sum(v > ALWAYS_LISTEN for v in vals)}/{len(vals)}", f"{sum(vals) / len(vals):.2f}",
                      f"{time.time() - t1:.0f}"])
@@ -79,7 +89,7 @@ def main(argv=None) -> int:
     H.print_table(["configuration", f"exact, seeds {seeds[0]}..{seeds[-1]}", "≥ −10", "> −10", "mean", "s"], rows,
                   title=f"Tiger-v0, 2-state controllers, learn --trials {a.trials} --out (always listen −10, "
                         f"best 2-state {BEST_2_STATE})")
-    path = H.write_json({"trials": a.trials, "seeds": seeds, "configs": out}, Path(a.out) / "tiger_options.json")
+    path = H.write_json({"trials": a.trials, "seeds": seeds, "configs": out}, Path(a.out) / ("tiger_trust_grid.json" if configs is TRUST_GRID else "tiger_options.json"))
     print(f"wrote {path}; {time.time() - t0:.0f} s")
     return 0
 

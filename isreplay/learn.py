@@ -37,7 +37,8 @@ from isreplay.data import Trial, TrialBatch
 from isreplay.errors import IsReplayError, PolicyError, StoreError
 from isreplay.estimators import ReplayData, behaviour_log_likelihoods, logsumexp_rows
 from isreplay.policies import DEFAULT_FLOOR, Policy
-from isreplay.search import SEARCH_FTOL, ConvergenceWarning, optimize_policy, per_decision_applies, sampled_value
+from isreplay.search import (SEARCH_FTOL, TRUST_GEOMETRIES, ConvergenceWarning, optimize_policy, per_decision_applies,
+                             sampled_value)
 from isreplay.simulate import Interrupted, run_trial
 from isreplay.store import Store, policy_id_for
 
@@ -610,6 +611,8 @@ def learn(
         :data:`isreplay.search.TRUST_GEOMETRIES`); ``best`` is that search on the final
         store. Off (``None``) by default.
     """
+    if trust_geometry not in TRUST_GEOMETRIES:
+        raise PolicyError(f"unknown trust geometry {trust_geometry!r} ({' or '.join(TRUST_GEOMETRIES)})")
     with learner_lock(store):
         data = store.load()
         inc = IncrementalReplay(data, reuse_columns=batch > 1)

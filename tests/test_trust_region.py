@@ -11,6 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from isreplay.api import store_info_for_env
+from isreplay.errors import PolicyError
 from isreplay.learn import TRUST_DECAY, learn
 from isreplay.policies import BoltzmannPolicy, TabularPolicy
 from isreplay.policies.base import Constraints
@@ -153,6 +154,9 @@ def test_learn_by_rows_keeps_each_row_within_the_radius_of_the_last_table(tmp_pa
         assert max(dr) <= r * np.sqrt(TRUST_DECAY / (TRUST_DECAY + b)) + 1e-9, (b, dr)
         moved += sum(dr)
     assert moved > 0
+    with pytest.raises(PolicyError, match="unknown trust geometry 'diag' \\(whole or row\\)"):
+        learn(env, store, template, 30, seed=0, trust_radius=r, trust_geometry="diag")
+    assert store.load().n_trials == 24  # refused before any trial ran
 
 
 def test_optimize_policy_with_a_radius_needs_a_start_and_keeps_to_it():
