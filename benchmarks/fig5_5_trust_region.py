@@ -18,7 +18,8 @@ For each noise and seed, what a user gets:
 from an empty store (the uniform table; ``api.learn_in_env``, the CLI's own call), and the
 exact profit of the table it writes (``isreplay.worlds.market_exact``) against the best
 threshold at that noise. Printed: the table of exact profits and gaps, and how many are
-within 2 (issue 16's must-show). Saved: ``fig5_5_trust_region.json`` under ``--out``.
+within 2 (issue 16's must-show). Saved: ``fig5_5_trust_region.json`` under ``--out``
+(``fig5_5_trust_region_row.json`` with ``--geometry row``).
 
     python benchmarks/fig5_5_trust_region.py              # noise 0.2 and 1.0, seeds 0-4, 4,000 trials
     python benchmarks/fig5_5_trust_region.py --quick      # noise 0.2, seed 0, 200 trials
