@@ -32,7 +32,8 @@ row's logits along their own normalised gradient. Printed: where each ends, as a
 The whole-table step lets the rows where moving the quote clearly pays set the pace,
 and at noise 1.0 the rows at imbalance ±1 keep their early sign (move) and end at
 −42.97; row by row they turn back to holding (−29.95, k = 2). In ``learn`` the row-by-row
-step did not hold both noises (README, fig 5.5 row): rarely visited rows step on noise.
+step is ``--trust-geometry row``; it did not hold both noises (README, "Fig 5.5: learning
+the market table"): rarely visited rows step on noise.
 """
 
 from __future__ import annotations

@@ -64,14 +64,16 @@ TRUST_GRID = {f"trust-{geo}-{r:g}-batch-{b}": {"trust_radius": r, "batch": b, "t
 def main(argv=None) -> int:
     p = H.base_parser(__doc__.splitlines()[0], runs=5, trials=100)
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="seeds (default 0..runs-1)")
-    p.add_argument("--configs", nargs="+", choices=list(CONFIGS), default=list(CONFIGS))
+    p.add_argument("--configs", nargs="+", choices=list(CONFIGS), default=None,
+                   help="configurations to run (default: all of them)")
     p.add_argument("--trust-grid", action="store_true",
                    help="instead of --configs: --trust-radius 0.3, 0.5, 1, 2 × --batch 1, 5, 10 × both geometries")
     p.add_argument("--quick", action="store_true", help="defaults and explore-floor-0.02, seed 0, 20 trials")
     a = p.parse_args(argv)
+    if a.trust_grid and (a.configs is not None or a.quick):
+        p.error("--trust-grid runs its own 24 configurations: drop --configs / --quick")
     configs = TRUST_GRID if a.trust_grid else CONFIGS
-    if a.trust_grid:
-        a.configs = list(TRUST_GRID)
+    a.configs = list(configs) if a.configs is None else a.configs
     if a.quick:
         configs, a.configs, a.seeds, a.trials = CONFIGS, ["defaults", "explore-floor-0.02"], [0], 20
     seeds = a.seeds if a.seeds is not None else list(range(a.runs))
