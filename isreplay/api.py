@@ -598,6 +598,11 @@ def safety_tested_optimum(s: Store, data: ReplayData, choose: "PolicyChooser", c
 SAFETY_THETAS = (None, 0.1, 0.03, 0.01)
 
 
+#: :meth:`PolicyChooser._at_floor`: an estimate within this fraction of the range of the
+#: stored returns above the lowest counts as sitting on it.
+FLOOR_TOL = 1e-6
+
+
 class PolicyChooser:
     """The next-policy rule of ``optimize`` and ``learn``: one source, bounded, or several.
 
@@ -608,9 +613,11 @@ class PolicyChooser:
     with its phase (:meth:`phase_label`: ``push SOURCE``, else the loop's phase name).
     While every stored return of the source being pushed or maximised is the same, its
     estimate gives no direction, so a random policy from ``sampler`` is run instead
-    (``seed`` makes it reproducible; trial k draws from the seed S · 1000003 + k),
-    but only on a store of fewer than ``explore_below`` trials (set by
-    :func:`isreplay.learn.learn_phased`), never for the final choice.
+    (``seed`` makes it reproducible; trial k draws from the seed S · 1000003 + k);
+    so too where the maximisation ends on an estimate at the lowest stored return of
+    the maximised source while some trials scored more (:meth:`_at_floor`: those
+    trials weigh nothing there). Both only on a store of fewer than ``explore_below``
+    trials (set by :func:`isreplay.learn.learn_phased`), never for the final choice.
     """
 
     def __init__(self, info: StoreInfo, template: Policy, *, maximize=None, theta=None, normalized=True,
@@ -702,7 +709,6 @@ class PolicyChooser:
 
     def _explore(self, data: ReplayData):
         """A random policy where the source that drives this choice is flat, else ``None``."""
-        from isreplay.learn import SEED_STRIDE
         from isreplay.multi import feasibility_phase
 
         n = data.n_trials
@@ -718,8 +724,31 @@ class PolicyChooser:
         if not all(flat[k] for k in self._driver(pushing)):
             return None
         self._labels[n] = None if pushing is None else f"push {self.bounds[pushing].source}"
+        return self._random(n)
+
+    def _random(self, n: int):
+        """The random policy for the trial chosen on a store of ``n`` trials."""
+        from isreplay.learn import SEED_STRIDE
+
         seed = None if self.seed is None else self.seed * SEED_STRIDE + n
         return self.sampler(np.random.default_rng(seed))
+
+    def _at_floor(self, data: ReplayData, est: float) -> bool:
+        """True where the maximised estimate ``est`` sits at the lowest stored return of
+        what it maximises, while some stored trial scored more: the trials that did carry
+        no weight where the search ended, so it gives no direction (the robot's feasible
+        policies going right, goal estimate ~1e-19, issue 13). In the loop only."""
+        n = data.n_trials
+        if not self.explores or n == 0 or (self.explore_below is not None and n >= self.explore_below):
+            return False
+        r = data.batch.returns
+        if self.method == "single":
+            v = r[:, self.source]
+        else:
+            w = np.asarray(self.weights, float)
+            v = r @ (w / w.sum())
+        lo, hi = float(v.min()), float(v.max())
+        return hi > lo and est <= lo + FLOOR_TOL * (hi - lo)
 
     def __call__(self, data: ReplayData):
         """For :func:`isreplay.learn.learn`: ``(policy, estimate, Σw̃², converged)``."""
@@ -744,6 +773,8 @@ class PolicyChooser:
         else:
             w = np.asarray(self.weights, float)
             est = float(sum(wi * srcs[n].value for wi, n in zip(w / w.sum(), self.sources)))
+        if pushed is None and est is not None and np.isfinite(est) and self._at_floor(data, est):
+            return self._random(data.n_trials), None, None, None
         ssq = next(iter(srcs.values())).sum_sq_weights
         return r.policy, est, ssq, r.converged
 

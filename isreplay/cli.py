@@ -719,7 +719,10 @@ def learn(
     first (--phase-trials each), then the joint climb from the α-mixture of their
     optima (thesis §4.2). With --constraint, while no stored policy meets the
     constraints the first unmet one is pushed (phase "push SOURCE"), then the bounded
-    maximisation runs (phase "bounded", thesis §4.3.1). Each trial's phase is shown
+    maximisation runs (phase "bounded", thesis §4.3.1); where the estimate of the
+    source pushed or maximised gives no direction (every stored return the same, or
+    the maximisation ending on the lowest), a random policy of the class runs
+    instead, with no estimate. Each trial's phase is shown
     in [brackets] and listed in --json ("phases", "phase_spans"). Phase boundaries
     are trial counts of the store: rerun the same command to continue in its phase."""
     from isreplay.api import learn_in_env

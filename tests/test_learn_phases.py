@@ -319,3 +319,38 @@ def test_joint_learning_under_a_constraint_bounds_each_source_phase(tmp_path):
     phases = [it.phase for it in res.iterations]
     assert phases[:6] == ["push source2"] * 6 and phases[6:] == ["joint"] * 2  # 30 is out of reach: always pushed
     assert res.to_dict(sources)["phase_spans"][0] == {"phase": "push source2", "first_trial": 1, "last_trial": 6}
+
+
+def test_a_bounded_search_that_ends_on_the_lowest_return_explores(tmp_path):
+    """Regression (issue 13, robot seed 0): after three trials, (goal, collisions) =
+    (4, -3), (0, 0), (0, -5), the bounded search ends on a feasible policy whose goal
+    estimate is the lowest stored goal (0): the one trial that reached the goal weighs
+    nothing there, and the loop reran such a right-going policy to the end (goal 0.00
+    after 300 trials). The chooser runs a random policy instead, with no estimate; for
+    the final choice (``explore_below`` reached) it does not."""
+    res, _ = learn_in_env(ROBOT, tmp_path / "r", "boltzmann", 3, maximize="goal",
+                          constraints=["collisions>=-0.5"], seed=0)
+    store = Store.open(tmp_path / "r")
+    data = store.load()
+    goal = data.batch.returns[:, 0]
+    assert goal.max() > 0 and data.batch.returns[:, 1].max() >= -0.5  # a goal trial; a feasible one
+
+    def chooser():
+        return PolicyChooser(store.info, BoltzmannPolicy.zeros("robot", 20), maximize="goal",
+                             constraints=["collisions>=-0.5"],
+                             sampler=lambda r: BoltzmannPolicy.random("robot", r, 20), seed=0)
+
+    found = chooser().run(data)  # what the search alone gives
+    assert found.feasible and found.estimate.sources["goal"].value <= goal.min() + 1e-6 * goal.max()
+    drawn = BoltzmannPolicy.random("robot", np.random.default_rng(0 * 1_000_003 + 3), 20)
+    policy, est, ssq, _ = chooser()(data)
+    assert est is None and ssq is None and np.array_equal(policy.params, drawn.params)
+    final = chooser()
+    final.explore_below = data.n_trials
+    policy, est, _, _ = final(data)
+    assert est is not None and np.array_equal(policy.params, found.policy.params)
+    # and in the loop: the fourth trial is that random policy, marked by its missing estimate
+    res, _ = learn_in_env(ROBOT, tmp_path / "r", "boltzmann", 4, maximize="goal",
+                          constraints=["collisions>=-0.5"], seed=0)
+    (it,) = res.iterations
+    assert it.phase == "bounded" and it.estimate is None and np.array_equal(it.policy.params, drawn.params)
