@@ -23,6 +23,7 @@ T - E[goal], T = 20. Saved: ``fig4_5_robot.png`` and ``fig4_5_robot.json`` under
     python benchmarks/fig4_5_robot.py                   # 6 bounds x seeds 0 1, 300 trials each
     python benchmarks/fig4_5_robot.py --quick           # bounds 0.5 1.0, 100 trials, 2,000 MC trials
     python benchmarks/fig4_5_robot.py --seeds 0 1 2 3 4 --bounds 0.5 --trials 300
+    python benchmarks/fig4_5_robot.py --constraint-pessimism 1   # learn --constraint-pessimism 1
 """
 
 from __future__ import annotations
@@ -72,6 +73,7 @@ class Job:
     seed: int
     eval_trials: int = 10_000
     exact: bool = True
+    constraint_pessimism: float = 0.0
 
 
 def run_job(job: Job) -> dict:
@@ -87,7 +89,8 @@ def run_job(job: Job) -> dict:
     with tempfile.TemporaryDirectory(prefix="isreplay-fig45-") as tmp:
         out = Path(tmp) / "p.json"
         result, _ = learn_in_env(ENV_ID, Path(tmp) / "store", "boltzmann", job.trials, maximize="goal",
-                                 constraints=[f"collisions>={-job.c:g}"], seed=job.seed, out=out)
+                                 constraints=[f"collisions>={-job.c:g}"], seed=job.seed, out=out,
+                                 constraint_pessimism=job.constraint_pessimism or None)
         policy = load_policy(out)
         returns = np.stack([it.returns for it in result.iterations])
     t_learn = time.perf_counter() - t0
@@ -224,6 +227,8 @@ def parse_args(argv=None):
     p.add_argument("--eval-trials", type=int, default=None, help="Monte Carlo trials per policy (default 10,000; --quick 2,000)")
     p.add_argument("--no-exact", action="store_true", help="skip the exact evaluation (≈ 1 s per policy)")
     p.add_argument("--quick", action="store_true", help="bounds 0.5 1.0, 100 trials, 2,000 MC trials (each overridable)")
+    p.add_argument("--constraint-pessimism", type=float, default=0.0, metavar="C",
+                   help="learn --constraint-pessimism C: the bound met only by the estimate less C·σ̂·√Σw̃² (default 0)")
     p.add_argument("--workers", type=int, default=MAX_WORKERS)
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
     p.add_argument("--json", action="store_true")
@@ -254,7 +259,8 @@ def fmt_table(results: list[dict], checks: dict) -> list[str]:
 
 def main(argv=None) -> dict:
     a = parse_args(argv)
-    jobs = [Job(float(c), a.trials, s, a.eval_trials, not a.no_exact) for s in a.seeds for c in a.bounds]
+    jobs = [Job(float(c), a.trials, s, a.eval_trials, not a.no_exact, a.constraint_pessimism)
+            for s in a.seeds for c in a.bounds]
     t0 = time.perf_counter()
     results = run_jobs(jobs, a.workers)
     wall = time.perf_counter() - t0
