@@ -664,6 +664,8 @@ class PolicyChooser:
                               f"(not --method {method})")
         self.constraint_pessimism = float(constraint_pessimism or 0.0)
         self.explore_below: int | None = None
+        #: whether the last call drew its policy at random (for the loop's ``random_trials``)
+        self.last_random = False
         self._labels: dict[int, str | None] = {}
 
     @property
@@ -756,8 +758,10 @@ class PolicyChooser:
 
         from isreplay.search import ConvergenceWarning
 
+        self.last_random = False
         explore = self._explore(data)
         if explore is not None:
+            self.last_random = True
             return explore, None, None, None
         with warnings.catch_warnings():  # in the loop, as for one source: the trial runs what was found
             warnings.simplefilter("ignore", ConvergenceWarning)
@@ -774,6 +778,7 @@ class PolicyChooser:
             w = np.asarray(self.weights, float)
             est = float(sum(wi * srcs[n].value for wi, n in zip(w / w.sum(), self.sources)))
         if pushed is None and est is not None and np.isfinite(est) and self._at_floor(data, est):
+            self.last_random = True
             return self._random(data.n_trials), None, None, None
         ssq = next(iter(srcs.values())).sum_sq_weights
         return r.policy, est, ssq, r.converged
@@ -957,25 +962,59 @@ def learn_in_env(
                               stall_window=STALL_WINDOW if stall_window is None else stall_window,
                               search_tol=chooser.search_tol)
     if result.best is not None and result.best_estimate is not None:
-        result.best_support = estimate_support(s, result.best, normalized)
+        result.best_support = estimate_support(s, result.best, normalized, constraints)
     if out is not None and result.best is not None:
         _save_out(result.best, out)
     return result, s.info.sources
 
 
-def estimate_support(store: Store, policy: Policy, normalized: bool = True) -> dict:
+#: :func:`estimate_support`: a constraint met by its estimate by fewer standard errors
+#: than this is reported as not established by the data.
+CONSTRAINT_MARGIN_STDERRS = 2.0
+
+
+def estimate_support(store: Store, policy: Policy, normalized: bool = True, constraints: Sequence = ()) -> dict:
     """How far the trials in ``store`` support an estimate of ``policy``'s return: the
     effective sample size of its whole-history importance weights (``ess`` = 1/Σw̃²;
     ``None`` where every weight is zero), the largest weight's share of the total, and the
     estimator's notes (low effective sample size, support violations). ``learn`` reports
-    it for the policy ``--out`` writes: a greedy choice can rest on one lucky trial."""
+    it for the policy ``--out`` writes: a greedy choice can rest on one lucky trial.
+
+    With ``constraints`` (:class:`isreplay.multi.Bound` or their text), ``constraints``
+    lists each one's estimate, standard error and margin (≥ 0: met by the estimate), and
+    a note names each that the estimate breaks or meets by fewer than
+    :data:`CONSTRAINT_MARGIN_STDERRS` standard errors: a bounded search ends on its
+    bound, where the estimate errs as often high as low (fig 4.5: collisions estimated
+    at 1.25 ± 0.16, on a bound of 1.25, were 1.59 in truth)."""
     from isreplay.estimators import _finite_or_none
+    from isreplay.multi import Bound
 
     est = MixtureEstimator(normalized).estimate(policy, store.load())
     first = None if est.degenerate else next(iter(est.sources.values()), None)
-    return {"ess": None if first is None else _finite_or_none(first.ess),
-            "max_weight_share": None if first is None else _finite_or_none(first.max_weight_share),
-            "notes": est.notes()}
+    out = {"ess": None if first is None else _finite_or_none(first.ess),
+           "max_weight_share": None if first is None else _finite_or_none(first.max_weight_share),
+           "notes": est.notes()}
+    if constraints:
+        rows = []
+        for b in (c if isinstance(c, Bound) else Bound.parse(c) for c in constraints):
+            src = None if est.degenerate else est.sources.get(b.source)
+            value = None if src is None else _finite_or_none(src.value)
+            se = None if src is None else _finite_or_none(src.stderr)
+            margin = None if value is None else float(b.margin(value))
+            rows.append({"constraint": str(b), "estimate": value, "stderr": se, "margin": margin,
+                         "met": None if margin is None else margin >= 0,
+                         "margin_stderrs": None if margin is None or not se else margin / se})
+            if margin is None:
+                out["notes"].append(f"constraint {b}: no estimate (the trials give the policy no weight)")
+            elif margin < 0:
+                out["notes"].append(f"constraint {b}: not met by the estimate ({value:.4g} ± {se or 0:.3g})")
+            elif se and margin < CONSTRAINT_MARGIN_STDERRS * se:
+                out["notes"].append(
+                    f"constraint {b}: met by the estimate ({value:.4g} ± {se:.3g}) by less than "
+                    f"{CONSTRAINT_MARGIN_STDERRS:g} standard errors, so the policy's true value may break it; "
+                    "--constraint-pessimism C asks the search for C standard errors of margin")
+        out["constraints"] = rows
+    return out
 
 
 def evaluate_in_env(

@@ -746,7 +746,8 @@ def learn(
     def progress(it) -> None:
         if not as_json:
             est = "" if it.estimate is None else f"  estimate {_fmt(it.estimate)}"
-            note = "  (neighbour of the greedy policy)" if it.explored else ""
+            note = "  (neighbour of the greedy policy)" if it.explored else (
+                "  (random: the estimate gives no direction)" if it.random and explore is Explore.greedy else "")
             phase = "" if it.phase is None else f"  [{it.phase}]"
             typer.echo(f"trial {it.trial_number:5d}/{trials}{phase}  return {', '.join(_fmt(v) for v in it.returns)}{est}{note}", err=True)
 
@@ -772,6 +773,12 @@ def learn(
     if d["best_estimate"] is not None:
         ess = "" if d["best_ess"] is None else f" (ESS {d['best_ess']:.3g} of {d['n_trials']} trials)"
         typer.echo(f"  estimate of the final policy: {_fmt(d['best_estimate'])}{ess}")
+        for c in d["best_constraints"]:
+            if c["estimate"] is not None:
+                met = "met" if c["met"] else "NOT met"
+                se = "" if c["stderr"] is None else f" ± {_fmt(c['stderr'])}"
+                k = "" if c["margin_stderrs"] is None else f", {c['margin_stderrs']:.2g} standard errors"
+                typer.echo(f"  {c['constraint']}: estimate {_fmt(c['estimate'])}{se}, {met} (margin {_fmt(c['margin'])}{k})")
         for note in d["best_notes"]:
             typer.echo(f"note: {note}", err=True)
     if out is not None:

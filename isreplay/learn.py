@@ -399,6 +399,7 @@ class Iteration:
     explored: bool = False  # the policy run was a neighbour of the greedy choice (stalled estimate)
     greedy: Policy | None = None  # the greedy choice, where a neighbour ran instead
     phase: str | None = None  # the phase of a phased run (:func:`learn_phased`), e.g. "source1", "joint"
+    random: bool = False  # the policy run was drawn at random (--explore random, or a flat estimate)
 
 
 @dataclass
@@ -426,6 +427,8 @@ class LearnResult:
             "stopped_stable": self.stopped_stable,
             "returns": [{s: float(it.returns[k]) for k, s in enumerate(sources)} for it in self.iterations],
             "neighbour_trials": [it.trial_number for it in self.iterations if it.explored],
+            "random_trials": [it.trial_number for it in self.iterations if it.random],
+            "best_constraints": list(support.get("constraints", [])),
             "phases": [it.phase for it in self.iterations],
             "phase_spans": phase_spans(self.iterations),
         }
@@ -668,24 +671,25 @@ def learn(
             for k in range(data.n_trials, n_trials):
                 rng = np.random.default_rng(_trial_seed(seed, k) if seed is not None else None)
                 est = ssq = conv = None
-                greedy, explored = None, False
+                greedy, explored, drawn = None, False, False
                 reused = bool(batch > 1 and k % batch and result.iterations)
                 if reused:  # the rest of a batch: the same policy
                     prev = result.iterations[-1]
-                    policy, greedy, explored = prev.policy, prev.greedy, prev.explored
+                    policy, greedy, explored, drawn = prev.policy, prev.greedy, prev.explored, prev.random
                     est, ssq, conv = prev.estimate, prev.sum_sq_weights, prev.converged
                 elif inc.data.n_trials == 0:
                     policy = init or template
                 elif explore == "random":
                     if random_policy is None:
                         raise IsReplayError("random exploration needs a random_policy sampler")
-                    policy = random_policy(rng)
+                    policy, drawn = random_policy(rng), True
                 elif random_policy is not None and _flat(inc.data, flat_sources if flat_sources is not None else [source]):
                     # every stored return of the maximised source(s) is the same: the estimate is
                     # flat and gives no direction, so greedy search would repeat itself; explore
-                    policy = random_policy(rng)
+                    policy, drawn = random_policy(rng), True
                 elif choose is not None:
                     policy, est, ssq, conv = choose(inc.data)
+                    drawn = bool(getattr(choose, "last_random", False))
                     result.best, result.best_estimate = policy, est
                 else:
                     d = inc.data
@@ -706,7 +710,7 @@ def learn(
                 tid = _append(store, trial, policy, first, len(result.iterations))
                 pid = policy_id_for(policy.to_spec())
                 inc.add(trial, policy, pid, tid)
-                it = Iteration(k + 1, policy, pid, trial.returns, est, ssq, conv, explored, greedy=greedy)
+                it = Iteration(k + 1, policy, pid, trial.returns, est, ssq, conv, explored, greedy=greedy, random=drawn)
                 result.iterations.append(it)
                 result.n_trials = k + 1
                 if progress is not None:

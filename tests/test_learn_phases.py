@@ -354,3 +354,57 @@ def test_a_bounded_search_that_ends_on_the_lowest_return_explores(tmp_path):
                           constraints=["collisions>=-0.5"], seed=0)
     (it,) = res.iterations
     assert it.phase == "bounded" and it.estimate is None and np.array_equal(it.policy.params, drawn.params)
+    assert it.random and res.to_dict(("goal", "collisions"))["random_trials"] == [4]
+
+
+def test_the_cli_marks_random_trials_and_reports_each_constraint(capsys, tmp_path):
+    """`learn --constraint` shows the random trials as such, and for the policy --out
+    writes each constraint's estimate, standard error and margin, with a note where the
+    margin is under 2 standard errors (a bounded search ends on its bound)."""
+    args = ["learn", ROBOT, "--store", tmp_path / "r", "--policy-class", "boltzmann", "--maximize", "goal",
+            "--constraint", "collisions>=-0.5", "--trials", 4, "--seed", 0]
+    code, out, err = run(capsys, *args)
+    assert code == 0
+    lines = err.splitlines()
+    assert lines[3].startswith("trial     4/4  [bounded]") and lines[3].endswith("(random: the estimate gives no direction)")
+    # trial 1 runs the uniform start; trial 2 is drawn while collisions (pushed) are flat; trial 3 is searched
+    assert ["random" in line for line in lines[:3]] == [False, True, False], lines[:3]
+    code, out, _ = run(capsys, *args[:-3], 5, "--seed", 0, "--json")
+    d = json.loads(out)
+    (c,) = d["best_constraints"]
+    assert c["constraint"] == "collisions>=-0.5" and c["met"] is (c["margin"] >= 0)
+    assert c["margin"] == pytest.approx(c["estimate"] + 0.5) and c["margin_stderrs"] == pytest.approx(c["margin"] / c["stderr"])
+    code, out, err = run(capsys, *args[:-3], 6, "--seed", 0)
+    c_line = next(line for line in out.splitlines() if line.startswith("  collisions>=-0.5: estimate "))
+    assert ", met (margin " in c_line or ", NOT met (margin " in c_line
+
+
+def test_estimate_support_reports_each_constraint_by_its_margin_in_standard_errors(tmp_path):
+    """Trials of the uniform robot policy, judged for that policy: every weight is 1, so
+    the estimate is the mean stored return (eq. 2.2). A bound met by half a standard
+    error gets a note, one met by three does not, one broken gets a note."""
+    from isreplay.api import estimate_support
+    from isreplay.estimators import MixtureEstimator
+
+    env = make_env(ROBOT)
+    store = Store.create(tmp_path / "s", store_info_for_env(env, ROBOT, {}, None))
+    uniform = BoltzmannPolicy.zeros("robot", 20)
+    rng = np.random.default_rng(5)
+    store.append([run_trial(env, uniform, rng, seed=int(rng.integers(1e9))) for _ in range(30)], uniform)
+    r = store.load().batch.returns
+    g, c = r.mean(axis=0)
+    est = MixtureEstimator(True).estimate(uniform, store.load()).sources
+    se_g, se_c = est["goal"].stderr, est["collisions"].stderr
+    assert est["goal"].value == pytest.approx(g) and est["collisions"].value == pytest.approx(c) and se_g > 0 < se_c
+    bounds = [f"collisions>={float(c - 0.5 * se_c)!r}", f"goal<={float(g + 3 * se_g)!r}", f"goal>={float(g + 1)!r}"]
+    out = estimate_support(store, uniform, True, bounds)
+    rows = out["constraints"]
+    assert [x["constraint"] for x in rows] == [str(Bound.parse(b)) for b in bounds]
+    assert [x["met"] for x in rows] == [True, True, False]
+    assert [x["margin_stderrs"] for x in rows] == pytest.approx([0.5, 3.0, -1 / se_g])
+    assert rows[0]["estimate"] == pytest.approx(c) and rows[0]["stderr"] == pytest.approx(se_c)
+    notes = [n for n in out["notes"] if n.startswith("constraint ")]
+    assert len(notes) == 2
+    assert notes[0].startswith(f"constraint {rows[0]['constraint']}: met by the estimate") and "less than 2 standard errors" in notes[0]
+    assert notes[1].startswith(f"constraint {rows[2]['constraint']}: not met by the estimate")
+    assert "constraints" not in estimate_support(store, uniform, True)
