@@ -987,7 +987,7 @@ def estimate_support(store: Store, policy: Policy, normalized: bool = True, cons
     bound, where the estimate errs as often high as low (fig 4.5: collisions estimated
     at 1.25 ± 0.16, on a bound of 1.25, were 1.59 in truth)."""
     from isreplay.estimators import _finite_or_none
-    from isreplay.multi import Bound
+    from isreplay.multi import MET_TOL, Bound
 
     est = MixtureEstimator(normalized).estimate(policy, store.load())
     first = None if est.degenerate else next(iter(est.sources.values()), None)
@@ -1002,11 +1002,11 @@ def estimate_support(store: Store, policy: Policy, normalized: bool = True, cons
             se = None if src is None else _finite_or_none(src.stderr)
             margin = None if value is None else float(b.margin(value))
             rows.append({"constraint": str(b), "estimate": value, "stderr": se, "margin": margin,
-                         "met": None if margin is None else margin >= 0,
+                         "met": None if margin is None else margin >= -MET_TOL,
                          "margin_stderrs": None if margin is None or not se else margin / se})
             if margin is None:
                 out["notes"].append(f"constraint {b}: no estimate (the trials give the policy no weight)")
-            elif margin < 0:
+            elif margin < -MET_TOL:
                 out["notes"].append(f"constraint {b}: not met by the estimate ({value:.4g} ± {se or 0:.3g})")
             elif se and margin < CONSTRAINT_MARGIN_STDERRS * se:
                 out["notes"].append(

@@ -584,7 +584,8 @@ def _print_search(d: dict, source: str | None) -> None:
         mark = " *" if source in (None, name) else ""
         typer.echo(f"  {name}: {_fmt(s['value'])} ± {_fmt(s['stderr'])}   ESS {_fmt(s['ess'])}   Σw̃² {_fmt(s['sum_sq_weights'])}{mark}")
     for c in d.get("constraints", []):
-        typer.echo(f"  constraint {c['constraint']}: estimate {_fmt(c['estimate'])}, margin {_fmt(c['margin'])} ({'met' if c['met'] else 'NOT met'})")
+        k = "" if c.get("margin_stderrs") is None else f", {c['margin_stderrs']:.2g} standard errors"
+        typer.echo(f"  constraint {c['constraint']}: estimate {_fmt(c['estimate'])}, margin {_fmt(c['margin'])}{k} ({'met' if c['met'] else 'NOT met'})")
 
 
 def _print_safety(d: dict, maximize: str | None, as_json: bool) -> None:

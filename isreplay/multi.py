@@ -78,6 +78,10 @@ class Bound:
         return f"{self.source}{self.op}{self.value:g}"
 
 
+#: A bound counts as met down to this margin below it (the search ends on its bounds).
+MET_TOL = 1e-9
+
+
 def _index(sources: Sequence[str], name: str) -> int:
     if name not in sources:
         raise EstimationError(f"unknown source {name!r} (sources: {', '.join(sources)})")
@@ -206,7 +210,13 @@ class MultiResult:
 
     @property
     def feasible(self) -> bool:
-        return all(m >= -1e-9 for m in self.margins.values())
+        return all(m >= -MET_TOL for m in self.margins.values())
+
+    def _constraint_row(self, b: Bound) -> dict:
+        src, margin = self.estimate.sources[b.source], self.margins[str(b)]
+        se = src.stderr if np.isfinite(src.stderr) else None
+        return {"constraint": str(b), "estimate": src.value, "stderr": se, "margin": margin,
+                "met": margin >= -MET_TOL, "margin_stderrs": margin / se if se else None}
 
     def to_dict(self) -> dict:
         d = self.estimate.to_dict()
@@ -216,11 +226,7 @@ class MultiResult:
             converged=self.converged,
             message=self.message,
             feasible=self.feasible,
-            constraints=[
-                {"constraint": str(b), "estimate": self.estimate.sources[b.source].value,
-                 "margin": self.margins[str(b)], "met": self.margins[str(b)] >= -1e-9}
-                for b in self.bounds
-            ],
+            constraints=[self._constraint_row(b) for b in self.bounds],
             policy=self.policy.to_spec(),
             **self.details,
         )

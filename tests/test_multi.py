@@ -252,6 +252,9 @@ def test_cli_constraints_and_joint(capsys, tmp_path):
     d = json.loads(cap.out)
     assert exc.value.code == 0 and d["feasible"] is False and d["constraints"][0]["met"] is False
     assert d["constraints"][0]["margin"] < 0 and "infeasible" in cap.err
+    c, src = d["constraints"][0], d["sources"]["source2"]
+    assert c["stderr"] == src["stderr"] and c["estimate"] == src["value"] and c["margin"] == src["value"] - 1000
+    assert c["margin_stderrs"] == pytest.approx(c["margin"] / c["stderr"])
     with pytest.raises(SystemExit) as exc:
         main(["optimize", str(store), "--policy-class", "tabular", "--joint", "--weights", "0.5,0.5", "--out", str(out), "--json"])
     d = json.loads(capsys.readouterr().out)
