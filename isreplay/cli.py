@@ -723,7 +723,10 @@ def learn(
     maximisation runs (phase "bounded", thesis §4.3.1); where the estimate of the
     source pushed or maximised gives no direction (every stored return the same, or
     the maximisation ending on the lowest), a random policy of the class runs
-    instead, with no estimate. Each trial's phase is shown
+    instead, marked "random" ("random_trials" in --json). The written policy's
+    estimate of each constraint is printed with its standard error and margin
+    ("best_constraints"), with a note where the margin is under 2 standard errors.
+    Each trial's phase is shown
     in [brackets] and listed in --json ("phases", "phase_spans"). Phase boundaries
     are trial counts of the store: rerun the same command to continue in its phase."""
     from isreplay.api import learn_in_env
