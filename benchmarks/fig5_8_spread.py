@@ -4,13 +4,13 @@ For each profit constraint c = −15, −10, …, 15, one run of bounded maximis
 (thesis §4.3; §5.3.2) from an empty store, as ``isreplay learn`` does it:
 
     isreplay learn isreplay/MarketSpread-v0 --store S --policy-class tabular \\
-        --maximize spread --constraint 'profit>=c' --constraint-pessimism 3 --theta 0.03 \\
+        --maximize spread --constraint 'profit>=c' --constraint-pessimism 2 --theta 0.03 \\
         --until-stable --env-kwargs '{"noise": 0.2}' --trials MAX --seed SEED --out p.json
 
 (the agent observes the spread, clipped at 4, and only narrows, keeps or widens it; the
-midquote follows the built-in reflex of fig 5.7). ``--constraint-pessimism 3`` (the
+midquote follows the built-in reflex of fig 5.7). ``--constraint-pessimism 2`` (the
 default here; ``--constraint-pessimism 0`` for the bound on the estimate alone) counts the
-bound as met only by the profit estimate less 3·σ̂·√Σw̃²: maximising the spread picks,
+bound as met only by the profit estimate less 2·σ̂·√Σw̃²: maximising the spread picks,
 among the policies whose profit estimates meet c, those whose estimates happen to be
 high, and without it every policy's true profit fell 2-9 below its constraint (seed 0). The policy it writes is judged by
 10,000 separate trials (vectorised; the thesis's judgement): its expected profit and
@@ -21,7 +21,7 @@ true profit is near its constraint (within ``--near``, default 3 profit units, o
 above it where the constraint does not bind). Saved: ``fig5_8_spread.png`` and
 ``.json`` under ``--out``.
 
-    python benchmarks/fig5_8_spread.py             # 7 constraints, up to 1,500 trials each
+    python benchmarks/fig5_8_spread.py             # 7 constraints, up to 3,000 trials each (about 28 min)
     python benchmarks/fig5_8_spread.py --quick     # constraints -10, 0, 10; 200 trials; 2,000 judging trials
 """
 
@@ -45,10 +45,15 @@ import fig5_common as C  # noqa: E402
 NOISE = 0.2
 CONSTRAINTS = (-15, -10, -5, 0, 5, 10, 15)
 NEAR = 3.0
-#: ``learn --constraint-pessimism`` of the runs. Measured (seed 0, c = -15 ... 15, true
-#: profit less c): 0: -9.0 ... -2.2 (2/7 within 3); 1: -7.9 ... -1.3 (3/7); 3: -5.1 ...
-#: +1.7 (5/7); 4: -4.0 ... +3.2 (5/7).
-CONSTRAINT_PESSIMISM = 3.0
+#: ``learn --constraint-pessimism`` of the runs. Measured after the seed fix (seed 0,
+#: c = -15 ... 15, up to 3,000 trials, each run ended by the stopping rule after 1,510-2,488;
+#: true profit less c): 2: +1.6 ... +2.6 (7/7 within 3); 3: +2.4 ... +3.3 (5/7). Before the
+#: fix (biased trials, 1,500 trials, every run cut at the cap): 0: -9.0 ... -2.2 (2/7); 1:
+#: -7.9 ... -1.3 (3/7); 3: -5.1 ... +1.7 (5/7); 4: -4.0 ... +3.2 (5/7).
+CONSTRAINT_PESSIMISM = 2.0
+#: ``--trials``: the cap of each run. The thesis's runs "numbered only about 2000" trials;
+#: with 1,500 every run ended at the cap, before the stopping rule of §5.2.3.
+MAX_TRIALS = 3000
 
 
 @dataclass(frozen=True)
@@ -127,7 +132,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--constraints", nargs="+", type=float, default=list(CONSTRAINTS))
     p.add_argument("--seeds", nargs="+", type=int, default=[0])
-    p.add_argument("--trials", type=int, default=1500)
+    p.add_argument("--trials", type=int, default=MAX_TRIALS)
     p.add_argument("--eval-trials", type=int, default=10_000)
     p.add_argument("--near", type=float, default=NEAR)
     p.add_argument("--constraint-pessimism", type=float, default=CONSTRAINT_PESSIMISM, metavar="C",
