@@ -21,7 +21,7 @@ true profit is near its constraint (within ``--near``, default 3 profit units, o
 above it where the constraint does not bind). Saved: ``fig5_8_spread.png`` and
 ``.json`` under ``--out``.
 
-    python benchmarks/fig5_8_spread.py             # 7 constraints, up to 3,000 trials each (about 28 min)
+    python benchmarks/fig5_8_spread.py             # 7 constraints, up to 3,000 trials each (28-31 min)
     python benchmarks/fig5_8_spread.py --quick     # constraints -10, 0, 10; 200 trials; 2,000 judging trials
 """
 
@@ -47,7 +47,7 @@ CONSTRAINTS = (-15, -10, -5, 0, 5, 10, 15)
 NEAR = 3.0
 #: ``learn --constraint-pessimism`` of the runs. Measured after the seed fix (seed 0,
 #: c = -15 ... 15, up to 3,000 trials, each run ended by the stopping rule after 1,510-2,488;
-#: true profit less c): 2: +1.6 ... +2.6 (7/7 within 3); 3: +2.4 ... +3.3 (5/7). Before the
+#: true profit less c): 2: +1.6 ... +2.6 (7/7 within 3; seed 1: +1.0 ... +1.8, 7/7); 3: +2.4 ... +3.3 (5/7). Before the
 #: fix (biased trials, 1,500 trials, every run cut at the cap): 0: -9.0 ... -2.2 (2/7); 1:
 #: -7.9 ... -1.3 (3/7); 3: -5.1 ... +1.7 (5/7); 4: -4.0 ... +3.2 (5/7).
 CONSTRAINT_PESSIMISM = 2.0
