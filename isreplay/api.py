@@ -987,7 +987,7 @@ def estimate_support(store: Store, policy: Policy, normalized: bool = True, cons
     bound, where the estimate errs as often high as low (fig 4.5: collisions estimated
     at 1.25 ± 0.16, on a bound of 1.25, were 1.59 in truth)."""
     from isreplay.estimators import _finite_or_none
-    from isreplay.multi import MET_TOL, Bound
+    from isreplay.multi import MET_TOL, Bound, constraint_row
 
     est = MixtureEstimator(normalized).estimate(policy, store.load())
     first = None if est.degenerate else next(iter(est.sources.values()), None)
@@ -997,13 +997,9 @@ def estimate_support(store: Store, policy: Policy, normalized: bool = True, cons
     if constraints:
         rows = []
         for b in (c if isinstance(c, Bound) else Bound.parse(c) for c in constraints):
-            src = None if est.degenerate else est.sources.get(b.source)
-            value = None if src is None else _finite_or_none(src.value)
-            se = None if src is None else _finite_or_none(src.stderr)
-            margin = None if value is None else float(b.margin(value))
-            rows.append({"constraint": str(b), "estimate": value, "stderr": se, "margin": margin,
-                         "met": None if margin is None else margin >= -MET_TOL,
-                         "margin_stderrs": None if margin is None or not se else margin / se})
+            row = constraint_row(b, None if est.degenerate else est.sources.get(b.source))
+            rows.append(row)
+            value, se, margin = row["estimate"], row["stderr"], row["margin"]
             if margin is None:
                 out["notes"].append(f"constraint {b}: no estimate (the trials give the policy no weight)")
             elif margin < -MET_TOL:

@@ -584,8 +584,15 @@ def _print_search(d: dict, source: str | None) -> None:
         mark = " *" if source in (None, name) else ""
         typer.echo(f"  {name}: {_fmt(s['value'])} ± {_fmt(s['stderr'])}   ESS {_fmt(s['ess'])}   Σw̃² {_fmt(s['sum_sq_weights'])}{mark}")
     for c in d.get("constraints", []):
-        k = "" if c.get("margin_stderrs") is None else f", {c['margin_stderrs']:.2g} standard errors"
-        typer.echo(f"  constraint {c['constraint']}: estimate {_fmt(c['estimate'])}, margin {_fmt(c['margin'])}{k} ({'met' if c['met'] else 'NOT met'})")
+        typer.echo(_constraint_line(c))
+
+
+def _constraint_line(c: dict) -> str:
+    """One constraint row (:func:`isreplay.multi.constraint_row`) as ``optimize`` and ``learn`` print it."""
+    se = "" if c["stderr"] is None else f" ± {_fmt(c['stderr'])}"
+    k = "" if c["margin_stderrs"] is None else f", {c['margin_stderrs']:.2g} standard errors"
+    met = "no estimate" if c["met"] is None else ("met" if c["met"] else "NOT met")
+    return f"  constraint {c['constraint']}: estimate {_fmt(c['estimate'])}{se}, margin {_fmt(c['margin'])}{k} ({met})"
 
 
 def _print_safety(d: dict, maximize: str | None, as_json: bool) -> None:
@@ -778,11 +785,7 @@ def learn(
         ess = "" if d["best_ess"] is None else f" (ESS {d['best_ess']:.3g} of {d['n_trials']} trials)"
         typer.echo(f"  estimate of the final policy: {_fmt(d['best_estimate'])}{ess}")
         for c in d["best_constraints"]:
-            if c["estimate"] is not None:
-                met = "met" if c["met"] else "NOT met"
-                se = "" if c["stderr"] is None else f" ± {_fmt(c['stderr'])}"
-                k = "" if c["margin_stderrs"] is None else f", {c['margin_stderrs']:.2g} standard errors"
-                typer.echo(f"  {c['constraint']}: estimate {_fmt(c['estimate'])}{se}, {met} (margin {_fmt(c['margin'])}{k})")
+            typer.echo(_constraint_line(c))
         for note in d["best_notes"]:
             typer.echo(f"note: {note}", err=True)
     if out is not None:

@@ -82,6 +82,21 @@ class Bound:
 MET_TOL = 1e-9
 
 
+def constraint_row(bound: Bound, source) -> dict:
+    """One constraint of a reported policy: ``bound``'s estimate (``source``, a
+    :class:`isreplay.estimators.SourceEstimate`, or ``None`` where the estimate is
+    degenerate), its standard error, margin (≥ 0: met) and the margin in standard
+    errors; ``None`` where undefined (JSON ``null``)."""
+    from isreplay.estimators import _finite_or_none
+
+    value = None if source is None else _finite_or_none(source.value)
+    se = None if source is None else _finite_or_none(source.stderr)
+    margin = None if value is None else float(bound.margin(value))
+    return {"constraint": str(bound), "estimate": value, "stderr": se, "margin": margin,
+            "met": None if margin is None else margin >= -MET_TOL,
+            "margin_stderrs": None if margin is None or not se else margin / se}
+
+
 def _index(sources: Sequence[str], name: str) -> int:
     if name not in sources:
         raise EstimationError(f"unknown source {name!r} (sources: {', '.join(sources)})")
@@ -212,12 +227,6 @@ class MultiResult:
     def feasible(self) -> bool:
         return all(m >= -MET_TOL for m in self.margins.values())
 
-    def _constraint_row(self, b: Bound) -> dict:
-        src, margin = self.estimate.sources[b.source], self.margins[str(b)]
-        se = src.stderr if np.isfinite(src.stderr) else None
-        return {"constraint": str(b), "estimate": src.value, "stderr": se, "margin": margin,
-                "met": margin >= -MET_TOL, "margin_stderrs": margin / se if se else None}
-
     def to_dict(self) -> dict:
         d = self.estimate.to_dict()
         d.update(
@@ -226,7 +235,7 @@ class MultiResult:
             converged=self.converged,
             message=self.message,
             feasible=self.feasible,
-            constraints=[self._constraint_row(b) for b in self.bounds],
+            constraints=[constraint_row(b, self.estimate.sources[b.source]) for b in self.bounds],
             policy=self.policy.to_spec(),
             **self.details,
         )

@@ -375,8 +375,8 @@ def test_the_cli_marks_random_trials_and_reports_each_constraint(capsys, tmp_pat
     assert c["constraint"] == "collisions>=-0.5" and c["met"] is (c["margin"] >= 0)
     assert c["margin"] == pytest.approx(c["estimate"] + 0.5) and c["margin_stderrs"] == pytest.approx(c["margin"] / c["stderr"])
     code, out, err = run(capsys, *args[:-3], 6, "--seed", 0)
-    c_line = next(line for line in out.splitlines() if line.startswith("  collisions>=-0.5: estimate "))
-    assert ", met (margin " in c_line or ", NOT met (margin " in c_line
+    c_line = next(line for line in out.splitlines() if line.startswith("  constraint collisions>=-0.5: estimate "))
+    assert " ± " in c_line and "standard errors" in c_line and c_line.endswith(("(met)", "(NOT met)")), c_line
 
 
 def test_estimate_support_reports_each_constraint_by_its_margin_in_standard_errors(tmp_path):
