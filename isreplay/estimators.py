@@ -81,6 +81,27 @@ def logsumexp_rows(a: np.ndarray) -> np.ndarray:
         return np.log(a.sum(axis=1)) + safe
 
 
+def column_sums(log_w: np.ndarray, returns: np.ndarray):
+    """The sums of :class:`WeightSums` for every column of ``log_w`` ``[n, P]`` at once:
+    ``m`` [P] (the column maxima), ``s0``, ``s2`` [P] and ``s1``, ``s2r``, ``s2rr``,
+    ``s1abs`` [P, K]. A column of ``-inf`` gives m = −inf and zero sums (as
+    :meth:`WeightSums.from_log_weights`); NaN log-weights give NaN sums.
+
+    The columns are laid out as rows (``[P, n]``, contiguous) so that each sum over
+    trials is numpy's pairwise sum of one row, as in the one-column code."""
+    lw = np.ascontiguousarray(np.asarray(log_w, float).T)
+    n_pol, n_sources = lw.shape[0], returns.shape[1]
+    if lw.shape[1] == 0:
+        z = np.zeros((n_pol, n_sources))
+        return np.full(n_pol, -np.inf), np.zeros(n_pol), z, np.zeros(n_pol), z, z, z
+    m = lw.max(axis=1)
+    dead = m == -np.inf
+    e = np.exp(lw - np.where(dead, 0.0, m)[:, None])
+    e2 = e * e
+    r = np.asarray(returns, float)
+    return m, e.sum(axis=1), e @ r, e2.sum(axis=1), e2 @ r, e2 @ (r**2), e @ np.abs(r)
+
+
 @dataclass(frozen=True)
 class WeightSums:
     """Sufficient sums of importance weights over a set of trials, scaled by exp(−m).
@@ -118,6 +139,15 @@ class WeightSums:
         e2 = e * e
         return cls(m, float(e.sum()), e @ returns, float(e2.sum()), e2 @ returns, e2 @ (returns**2), len(log_w),
                    e @ np.abs(returns))
+
+    @classmethod
+    def from_log_weight_columns(cls, log_w: np.ndarray, returns: np.ndarray) -> list["WeightSums"]:
+        """:meth:`from_log_weights` of every column of ``log_w`` ``[n, P]`` (one target
+        policy per column), computed for all columns at once (:func:`column_sums`)."""
+        m, s0, s1, s2, s2r, s2rr, s1abs = column_sums(log_w, returns)
+        n = log_w.shape[0]
+        return [cls(float(m[j]), float(s0[j]), s1[j], float(s2[j]), s2r[j], s2rr[j], n, s1abs[j])
+                for j in range(log_w.shape[1])]
 
     def combine(self, other: "WeightSums") -> "WeightSums":
         if other.m == -np.inf:

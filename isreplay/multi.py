@@ -34,7 +34,7 @@ import numpy as np
 
 from isreplay.errors import EstimationError, PolicyError
 from isreplay.estimators import (Estimate, MixtureEstimator, ReplayData, WeightSums, behaviour_log_likelihoods,
-                                 estimate_value_and_grad)
+                                 column_sums, estimate_value_and_grad)
 from isreplay.policies import MixturePolicy, Policy
 from isreplay.policies.base import DEFAULT_FLOOR
 from isreplay.search import (
@@ -177,6 +177,21 @@ class VectorObjective:
             return None
         return out
 
+    def values_many(self, thetas: Sequence[np.ndarray]) -> list[VectorValues | None]:
+        """:meth:`values` without gradients for many parameter vectors at once: one
+        ``[n, P]`` block of log-likelihoods (:func:`_many_values`) instead of P passes.
+        ``None`` where θ is not a valid policy or an estimate is not finite."""
+        pols = [self._policy(t) for t in thetas]
+        if any(p is not None and self._split(p) for p in pols):
+            return [self.values(t, need_grad=False) for t in thetas]
+        valid = [j for j, p in enumerate(pols) if p is not None]
+        out: list[VectorValues | None] = [None] * len(pols)
+        values, sum_sqs = _many_values([pols[j] for j in valid], self.data, self.normalized)
+        for j, v, ssq in zip(valid, values, sum_sqs):
+            if np.all(np.isfinite(v)):
+                out[j] = VectorValues(v, None, float(ssq))
+        return out
+
     def feasible(self, vg) -> bool:
         if vg is None:
             return False
@@ -292,21 +307,22 @@ def boundary_start(
     fs = sorted(range(len(feasible)), key=lambda k: -float(w @ feasible_values[k]))[:pairs]
     gs = sorted(range(len(better)), key=lambda k: -float(w @ better_values[k]))[:pairs]
     best_x, best_v = feasible[fs[0]], float(w @ feasible_values[fs[0]])
-    for f in fs:
-        xf = np.asarray(feasible[f], float)
-        for g in gs:
-            xg = np.asarray(better[g], float)
-            lo, hi, at = 0.0, 1.0, None
-            for _ in range(steps):
-                mid = 0.5 * (lo + hi)
-                x = constraints.project(xf + mid * (xg - xf))
-                vg = obj.values(x, need_grad=False)
-                if obj.feasible(vg):
-                    lo, at = mid, (x, float(w @ vg.values))
-                else:
-                    hi = mid
-            if at is not None and at[1] > best_v:
-                best_x, best_v = at
+    # every segment bisected at once: one batch of policies (:meth:`VectorObjective.values_many`) per step
+    xf = [np.asarray(feasible[f], float) for f in fs for _ in gs]
+    xg = [np.asarray(better[g], float) for _ in fs for g in gs]
+    lo, hi = np.zeros(len(xf)), np.ones(len(xf))
+    at: list[tuple[np.ndarray, float] | None] = [None] * len(xf)
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        xs = [constraints.project(a + m * (b - a)) for a, b, m in zip(xf, xg, mid)]
+        for s, (x, vg) in enumerate(zip(xs, obj.values_many(xs))):
+            if obj.feasible(vg):
+                lo[s], at[s] = mid[s], (x, float(w @ vg.values))
+            else:
+                hi[s] = mid[s]
+    for a in at:
+        if a is not None and a[1] > best_v:
+            best_x, best_v = a
     return best_x
 
 
@@ -339,33 +355,38 @@ def bounded_maximize(
     """
     sources = data.batch.sources
     bounds = tuple(bounds)
-    starts, vals = start_values(data, template, normalized, theta_max)
+    starts, keys, values, sum_sqs = start_values(data, template, normalized, theta_max)
     slack = constraint_slack(data, constraint_pessimism)
 
-    def meets(j: int, upto: int) -> bool:
-        return _meets(vals[j][0], bounds[:upto], sources, vals[j][1], slack)
+    def meeting(upto: int) -> np.ndarray:
+        """Positions in ``keys`` of the starts meeting ``bounds[:upto]``."""
+        return np.flatnonzero(_meets_many(values, sum_sqs, bounds[:upto], sources, slack))
 
     target_w, active, phase = np.asarray(weights, float), bounds, label
-    feasible_starts = [j for j in vals if meets(j, len(bounds))]
-    i = pushed_bound(bounds, [v for v, _ in vals.values()], sources, [q for _, q in vals.values()], slack)
+    feasible_starts = meeting(len(bounds))
+    i = pushed_bound(bounds, values, sources, sum_sqs, slack)
     if i is not None:
         b = bounds[i]
         target_w = np.zeros(len(sources))
         target_w[_index(sources, b.source)] = b.sign
         active = bounds[:i]
         phase = f"seek feasibility: pushing {b} subject to {', '.join(map(str, active)) or 'nothing'}"
-        feasible_starts = [j for j in vals if meets(j, i)]
+        feasible_starts = meeting(i)
     obj = VectorObjective(data, template, normalized, active, theta_max, slack=slack)
     constraints = template.constraints(floor)
-    if feasible_starts:
-        j = max(feasible_starts, key=lambda k: float(target_w @ vals[k][0]))
-        x0 = starts[j].params
-        feasible_set, top = set(feasible_starts), float(target_w @ vals[j][0])
-        better = [k for k in vals if k not in feasible_set and float(target_w @ vals[k][0]) > top]
-        if better:
-            x0 = boundary_start(obj, target_w, constraints, [starts[k].params for k in feasible_starts],
-                                [vals[k][0] for k in feasible_starts], [starts[k].params for k in better],
-                                [vals[k][0] for k in better])
+    if len(feasible_starts):
+        scores = values @ target_w
+        j = feasible_starts[np.argmax(scores[feasible_starts])]
+        x0 = starts[keys[j]].params
+        others = np.ones(len(keys), bool)
+        others[feasible_starts] = False
+        better = np.flatnonzero(others & (scores > scores[j]))
+        if len(better):
+            # the BOUNDARY_PAIRS best of each side, in the order boundary_start takes them
+            fs = feasible_starts[np.argsort(-scores[feasible_starts], kind="stable")[:BOUNDARY_PAIRS]]
+            gs = better[np.argsort(-scores[better], kind="stable")[:BOUNDARY_PAIRS]]
+            x0 = boundary_start(obj, target_w, constraints, [starts[keys[k]].params for k in fs], values[fs],
+                                [starts[keys[k]].params for k in gs], values[gs])
     else:
         x0 = template.params
     with warnings.catch_warnings(record=True) as caught:
@@ -398,6 +419,26 @@ def _meets(values: np.ndarray, bounds: Sequence[Bound], sources: Sequence[str], 
                for b, k in ((b, _index(sources, b.source)) for b in bounds))
 
 
+def _meets_many(values: np.ndarray, sum_sqs: np.ndarray, bounds: Sequence[Bound], sources: Sequence[str],
+                slack: np.ndarray | None = None) -> np.ndarray:
+    """:func:`_meets` for many policies at once: ``values`` ``[P, K]``, ``sum_sqs`` ``[P]``
+    → ``[P]`` bool."""
+    values = np.asarray(values, float).reshape(-1, len(sources))
+    ok = np.ones(len(values), bool)
+    if not bounds:
+        return ok
+    if slack is not None:
+        q = np.asarray(sum_sqs, float)
+        ok &= np.isfinite(q)
+        root = np.sqrt(np.maximum(np.where(ok, q, 0.0), 0.0))
+    for b in bounds:
+        k = _index(sources, b.source)
+        v = values[:, k] if slack is None else values[:, k] - b.sign * slack[k] * root
+        with np.errstate(invalid="ignore"):
+            ok &= b.margin(v) >= 0
+    return ok
+
+
 def constraint_slack(data: ReplayData, pessimism: float) -> np.ndarray | None:
     """``[K]`` C·σ̂ₖ, with σ̂ₖ the standard deviation of the stored returns of source k:
     a bound on source k is then met only when R̂ₖ − C·σ̂ₖ·√Σw̃² ≥ c (``<=``:
@@ -415,39 +456,46 @@ def constraint_slack(data: ReplayData, pessimism: float) -> np.ndarray | None:
 
 def start_values(
     data: ReplayData, template: Policy, normalized: bool = True, theta_max: float | None = None,
-) -> tuple[list[Policy], dict[int, tuple[np.ndarray, float]]]:
+) -> tuple[list[Policy], np.ndarray, np.ndarray, np.ndarray]:
     """The sampled policies that can start a search of ``template``'s class
     (:func:`candidate_starts`) and, for those with a finite estimate (and Σ w̃² ≤
-    ``theta_max``), index → (estimated returns [K], Σ w̃²)."""
+    ``theta_max``): their indices into that list ``[P]``, estimated returns ``[P, K]``
+    and Σ w̃² ``[P]``."""
     starts = candidate_starts(data, template)
-    vals = dict(enumerate(_many_values(starts, data, normalized)))
-    return starts, {j: v for j, v in vals.items()
-                    if np.all(np.isfinite(v[0])) and (theta_max is None or v[1] <= theta_max)}
+    values, sum_sqs = _many_values(starts, data, normalized)
+    ok = np.all(np.isfinite(values), axis=1)
+    if theta_max is not None:
+        with np.errstate(invalid="ignore"):
+            ok &= sum_sqs <= theta_max
+    keys = np.flatnonzero(ok)
+    return starts, keys, values[keys], sum_sqs[keys]
 
 
 #: Policies scored at once by :func:`_many_values` (an [n, P] block of log-likelihoods).
 MANY_CHUNK = 256
 
 
-def _many_values(policies: Sequence[Policy], data: ReplayData, normalized: bool) -> list[tuple[np.ndarray, float]]:
-    """:func:`_all_values` of every policy, from one ``[n, P]`` block of log-likelihoods
-    per :data:`MANY_CHUNK` policies (:func:`behaviour_log_likelihoods`: one feature pass
-    for many Boltzmann weights, one matrix product for many tables)."""
-    out: list[tuple[np.ndarray, float]] = []
-    if not policies:
-        return out
-    if data.n_trials == 0:
-        return [(np.full(len(data.batch.sources), np.nan), float("nan")) for _ in policies]
+def _many_values(policies: Sequence[Policy], data: ReplayData, normalized: bool) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_all_values` of every policy: ``[P, K]`` estimates and ``[P]`` Σ w̃² (NaN
+    rows where every weight is zero), from one ``[n, P]`` block of log-likelihoods per
+    :data:`MANY_CHUNK` policies (:func:`behaviour_log_likelihoods`: one feature pass
+    for many Boltzmann weights, one matrix product for many tables) and its
+    :func:`~isreplay.estimators.column_sums`."""
+    n_sources = len(data.batch.sources)
+    values, sum_sqs = np.full((len(policies), n_sources), np.nan), np.full(len(policies), np.nan)
+    if not policies or data.n_trials == 0:
+        return values, sum_sqs
     log_q, returns = data.log_density, data.batch.returns
     for start in range(0, len(policies), MANY_CHUNK):
         block = behaviour_log_likelihoods(data.batch, list(policies[start:start + MANY_CHUNK])) - log_q[:, None]
-        for j in range(block.shape[1]):
-            sums = WeightSums.from_log_weights(block[:, j], returns)
-            if sums.degenerate:
-                out.append((np.full(len(data.batch.sources), np.nan), float("nan")))
-            else:
-                out.append((sums.normalized() if normalized else sums.unnormalized(), float(sums.sum_sq_normalized())))
-    return out
+        m, s0, s1, s2, *_ = column_sums(block, returns)
+        # degenerate (every weight zero): eq. 2.2 is 0/0 (WeightSums.degenerate)
+        live = (m != -np.inf) & (s0 != 0.0)
+        rows = start + np.flatnonzero(live)
+        s0, m = s0[live], m[live]
+        values[rows] = s1[live] / s0[:, None] if normalized else np.exp(m)[:, None] * s1[live] / data.n_trials
+        sum_sqs[rows] = s2[live] / s0**2
+    return values, sum_sqs
 
 
 def pushed_bound(bounds: Sequence[Bound], values: Sequence[np.ndarray], sources: Sequence[str],
@@ -458,10 +506,11 @@ def pushed_bound(bounds: Sequence[Bound], values: Sequence[np.ndarray], sources:
     are none). With ``slack``, met by their pessimistic values (``sum_sqs``: each
     policy's Σw̃²; :func:`_meets`)."""
     bounds = tuple(bounds)
-    sum_sqs = [0.0] * len(values) if sum_sqs is None else list(sum_sqs)
+    values = np.asarray(values, float).reshape(-1, len(sources))
+    sum_sqs = np.zeros(len(values)) if sum_sqs is None else np.asarray(sum_sqs, float)
 
     def ok(upto: int) -> bool:
-        return any(_meets(v, bounds[:upto], sources, q, slack) for v, q in zip(values, sum_sqs))
+        return bool(_meets_many(values, sum_sqs, bounds[:upto], sources, slack).any())
 
     if not bounds or ok(len(bounds)):
         return None
@@ -474,9 +523,8 @@ def feasibility_phase(
 ) -> int | None:
     """:func:`pushed_bound` on the store's sampled policies: which bound
     :func:`bounded_maximize` would push on ``data`` (``None``: none, it maximises)."""
-    _, vals = start_values(data, template, normalized, theta_max)
-    return pushed_bound(bounds, [v for v, _ in vals.values()], data.batch.sources, [q for _, q in vals.values()],
-                        constraint_slack(data, constraint_pessimism))
+    _, _, values, sum_sqs = start_values(data, template, normalized, theta_max)
+    return pushed_bound(bounds, values, data.batch.sources, sum_sqs, constraint_slack(data, constraint_pessimism))
 
 
 # --------------------------------------------------------------------------- joint maximisation

@@ -157,6 +157,26 @@ def test_weight_sums_combine_across_chunks_exactly(log_w, cut):
     np.testing.assert_allclose(whole.sum_sq_normalized(), np.sum((w / w.sum()) ** 2), rtol=1e-10)
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 30), st.integers(1, 6), st.integers(0, 2**31 - 1))
+def test_column_sums_equal_the_one_column_sums(n, n_policies, seed):
+    """WeightSums.from_log_weight_columns (all target policies at once, as the bounded
+    search scores every stored policy) gives each column's from_log_weights: columns of
+    -inf (a target that cannot produce any trial) stay degenerate, a NaN stays NaN."""
+    rng = np.random.default_rng(seed)
+    lw = rng.uniform(-800, 50, size=(n, n_policies))
+    lw[rng.random(lw.shape) < 0.2] = -np.inf
+    lw[:, 0] = -np.inf
+    if n_policies > 2:
+        lw[0, 2] = np.nan
+    returns = rng.normal(size=(n, 2)) * 10
+    for j, col in enumerate(WeightSums.from_log_weight_columns(lw, returns)):
+        one = WeightSums.from_log_weights(lw[:, j], returns)
+        assert col.degenerate == one.degenerate and col.n == one.n
+        for f in ("m", "s0", "s1", "s2", "s2r", "s2rr", "s1abs"):
+            np.testing.assert_allclose(getattr(col, f), getattr(one, f), rtol=1e-12, atol=0, equal_nan=True)
+
+
 def test_estimate_in_small_trial_chunks_equals_one_pass():
     env = make_env("isreplay/LeftRight-v0")
     data = gather(env, [leftright(0.2, 0.9), leftright(0.6, 0.4)], 40, seed=11)

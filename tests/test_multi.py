@@ -12,7 +12,9 @@ from isreplay.data import TrialBatch
 from isreplay.estimators import MixtureEstimator, ReplayData
 from isreplay.multi import (
     Bound,
+    VectorObjective,
     _meets,
+    _meets_many,
     bounded_maximize,
     constrained_unit_direction,
     hypervolume,
@@ -204,6 +206,33 @@ def test_pessimistic_bound_is_met_by_the_estimate_less_its_standard_error():
     assert not _meets(v, [Bound.parse("b<=11")], sources, 0.36, slack)  # 10 + 1.2 = 11.2
     assert _meets(v, [Bound.parse("b<=11")], sources, 0.36)  # no slack: the estimate alone
     assert not _meets(v, [Bound.parse("b>=0")], sources, float("nan"), slack)  # undefined Σw̃²: not met
+
+
+def test_many_policies_at_once_match_one_at_a_time(coop_data):
+    """The batched scoring behind the bounded search's starts and edge search
+    (VectorObjective.values_many, _meets_many) equals the one-policy code: the same
+    estimates and Σw̃², None for a parameter vector that is no policy, the same
+    bounds met (with and without pessimism, NaN Σw̃² never meeting one)."""
+    template = TabularPolicy.uniform(7, 3)
+    bounds = [Bound.parse("source2>=12"), Bound.parse("source1<=20")]
+    rng = np.random.default_rng(3)
+    thetas = [TabularPolicy(rng.dirichlet([1, 1, 1], size=7)).params for _ in range(12)] + [np.ones(21)]
+    obj = VectorObjective(coop_data, template, True, bounds)
+    many = obj.values_many(thetas)
+    assert many[-1] is None and obj.values(thetas[-1], need_grad=False) is None  # rows sum to 3
+    for theta, vg in zip(thetas[:-1], many[:-1]):
+        one = obj.values(theta, need_grad=False)
+        np.testing.assert_allclose(vg.values, one.values, rtol=1e-12)
+        assert vg.sum_sq == pytest.approx(one.sum_sq, rel=1e-12)
+    values = np.array([vg.values for vg in many[:-1]] + [[5.0, 13.0]])
+    sum_sqs = np.array([vg.sum_sq for vg in many[:-1]] + [np.nan])
+    for slack in (None, np.array([1.0, 2.0])):
+        got = _meets_many(values, sum_sqs, bounds, SOURCES, slack)
+        want = [_meets(v, bounds, SOURCES, q, slack) for v, q in zip(values, sum_sqs)]
+        assert got.tolist() == want
+        assert 0 < sum(want) < len(want) or slack is not None  # the bounds split the policies
+    assert _meets_many(values, sum_sqs, bounds, SOURCES)[-1] and not _meets_many(
+        values, sum_sqs, bounds, SOURCES, np.array([1.0, 2.0]))[-1]  # NaN Σw̃²: met only without slack
 
 
 def test_bounded_maximisation_with_constraint_pessimism_keeps_a_standard_error_of_margin(coop_data):
