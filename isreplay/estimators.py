@@ -260,6 +260,8 @@ class ReplayData:
     mixture_counts: np.ndarray | None = None
     _log_density: np.ndarray | None = field(default=None, repr=False)
     _returns_ok: bool = field(default=False, repr=False)
+    #: the learning loop's :class:`StoredWeights` of these very trials and policies, if any
+    _stored_weights: "StoredWeights | None" = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         self.policy_index = np.asarray(self.policy_index, dtype=np.int64)
@@ -369,6 +371,120 @@ def _group_by_class(policies: Sequence[Policy], index: np.ndarray):
     for j in index:
         groups.setdefault(type(policies[j]), []).append(int(j))
     return groups
+
+
+#: :class:`StoredWeights` is kept for stores of at least this many (trial, stored policy)
+#: pairs: below it (every world the tests pin) the stored policies are scored afresh.
+STORED_WEIGHTS_MIN = 1 << 20
+#: ... and dropped beyond this many (memory: two float64 matrices of its allocated size).
+STORED_WEIGHTS_MAX = 1 << 24
+#: The weights are products of two scaled factors, each at most 1; the spread of the
+#: log-densities log p̄(hⁱ) must stay under this for the largest weight of every policy
+#: to stay a normal number (e⁻³⁰⁰; its square e⁻⁶⁰⁰). Wider spreads are scored afresh.
+STORED_WEIGHTS_SPREAD = 300.0
+
+
+class StoredWeights:
+    """The likelihood of every stored trial under every stored policy, as the learning
+    loop grows a store a trial at a time, so that the estimates of all the stored
+    policies (the starts of a bounded search, thesis §4.3.1) cost two matrix-vector
+    products per trial instead of an ``[n, P]`` pass of exponentials.
+
+    Keeps Ã[i, j] = exp(log A(hⁱ, πʲ) − c_j), with c_j = maxᵢ log A(hⁱ, πʲ), and Ã².
+    For any mixture density p̄, with b = minᵢ log p̄(hⁱ) and uᵢ = exp(b − log p̄(hⁱ)) ≤ 1,
+    the importance weight is wⁱʲ = Ã[i, j]·uᵢ·e^{c_j − b}: the sums of
+    :class:`WeightSums` of policy j are Ãᵀu, Ãᵀ(u∘R) and (Ã²)ᵀu², times powers of
+    e^{c_j − b} that cancel in eq. 2.2 and in Σ w̃². Where the log-densities spread more
+    than :data:`STORED_WEIGHTS_SPREAD`, :meth:`sums` returns ``None`` (score afresh).
+
+    Rows (trials) and columns (policies) are appended; a new trial that is more likely
+    under πʲ than every earlier one rescales column j (O(n)). Arrays grow by half again
+    when full; past :data:`STORED_WEIGHTS_MAX` allocated entries :meth:`add` returns
+    ``False`` and the owner drops this object.
+    """
+
+    def __init__(self, log_lik: np.ndarray):
+        log_lik = np.asarray(log_lik, float)
+        self.n, self.p = log_lik.shape
+        self._a = np.zeros((max(16, self.n + self.n // 2), max(16, self.p + self.p // 2)))
+        self._a2 = np.zeros_like(self._a)
+        self._c = np.full(self._a.shape[1], -np.inf)
+        self._set_columns(0, log_lik)
+
+    @property
+    def allocated(self) -> int:
+        return self._a.size
+
+    def _set_columns(self, start: int, log_lik: np.ndarray) -> None:
+        """Columns ``start:start + k`` from ``log_lik`` ``[n, k]`` (all rows)."""
+        k = log_lik.shape[1]
+        c = log_lik.max(axis=0) if len(log_lik) else np.full(k, -np.inf)
+        live = np.isfinite(c)
+        a = np.zeros_like(log_lik)
+        a[:, live] = np.exp(log_lik[:, live] - c[live])
+        self._a[:self.n, start:start + k] = a
+        self._a2[:self.n, start:start + k] = a * a
+        self._c[start:start + k] = c
+
+    def _grow(self, rows: int, cols: int) -> bool:
+        r, c = self._a.shape
+        if rows <= r and cols <= c:
+            return True
+        r2, c2 = max(r, rows + rows // 2), max(c, cols + cols // 2)
+        if r2 * c2 > STORED_WEIGHTS_MAX:
+            return False
+        for name in ("_a", "_a2"):
+            old = getattr(self, name)
+            new = np.zeros((r2, c2))
+            new[:self.n, :self.p] = old[:self.n, :self.p]
+            setattr(self, name, new)
+        self._c = np.concatenate([self._c, np.full(c2 - c, -np.inf)])
+        return True
+
+    def add(self, new_column: np.ndarray | None, row: np.ndarray) -> bool:
+        """One trial more: ``new_column`` ``[n]``, the old trials under a new policy (``None``
+        when the trial's policy is stored already), then ``row`` ``[P]``, the new trial
+        under every stored policy (the new one last). ``False``: too large to keep."""
+        p = self.p + (new_column is not None)
+        if len(row) != p or (new_column is not None and len(new_column) != self.n):
+            raise ValueError("StoredWeights.add: a row or column of the wrong length")
+        if not self._grow(self.n + 1, p):
+            return False
+        if new_column is not None:
+            self._set_columns(self.p, np.asarray(new_column, float)[:, None])
+            self.p = p
+        row = np.asarray(row, float)
+        c = self._c[:p]
+        up = row > c
+        if up.any():
+            js = np.flatnonzero(up)
+            f = np.where(np.isfinite(c[js]), np.exp(c[js] - row[js]), 0.0)
+            self._a[:self.n, js] *= f
+            self._a2[:self.n, js] *= f * f
+            c[js] = row[js]
+        with np.errstate(invalid="ignore"):
+            a = np.where(np.isfinite(c), np.exp(row - c), 0.0)
+        self._a[self.n, :p] = a
+        self._a2[self.n, :p] = a * a
+        self.n += 1
+        return True
+
+    def sums(self, log_density: np.ndarray, returns: np.ndarray):
+        """``(s0 [P], s1 [P, K], s2 [P], log_scale [P])`` for every stored policy, the sums of
+        :class:`WeightSums` up to a factor: the weights are e^{log_scale}·(those of s0, s1),
+        so eq. 2.2 is s1/s0, Σw̃² is s2/s0² and eq. 2.1 is e^{log_scale}·s1/n. ``None``
+        where the log-densities spread too widely or are not all finite."""
+        lq = np.asarray(log_density, float)
+        if len(lq) != self.n or not np.all(np.isfinite(lq)):
+            return None
+        b = float(lq.min())
+        if float(lq.max()) - b > STORED_WEIGHTS_SPREAD:
+            return None
+        u = np.exp(b - lq)
+        a = self._a[:self.n, :self.p]
+        first = a.T @ np.column_stack([u, u[:, None] * returns])
+        s2 = self._a2[:self.n, :self.p].T @ (u * u)
+        return first[:, 0], first[:, 1:], s2, self._c[:self.p] - b
 
 
 def behaviour_log_likelihoods(batch: TrialBatch, policies: Sequence[Policy]) -> np.ndarray:

@@ -35,7 +35,8 @@ import pyarrow.parquet as pq
 
 from isreplay.data import Trial, TrialBatch
 from isreplay.errors import IsReplayError, PolicyError, StoreError
-from isreplay.estimators import ReplayData, behaviour_log_likelihoods, logsumexp_rows
+from isreplay.estimators import (STORED_WEIGHTS_MIN, ReplayData, StoredWeights, behaviour_log_likelihoods,
+                                 logsumexp_rows)
 from isreplay.policies import DEFAULT_FLOOR, Policy
 from isreplay.search import (SEARCH_FTOL, TRUST_GEOMETRIES, ConvergenceWarning, optimize_policy, per_decision_applies,
                              sampled_value)
@@ -91,6 +92,9 @@ class IncrementalReplay:
         self._prefix_sum: np.ndarray | None = None
         #: (policy id, log A(hⁱ, π) of every stored trial) for the last trial's policy
         self._column: tuple[str, np.ndarray] | None = None
+        #: every stored trial under every stored policy (:class:`StoredWeights`), once the
+        #: store holds STORED_WEIGHTS_MIN (trial, policy) pairs; ``False``: given up
+        self._stored: StoredWeights | None | bool = None
 
     @property
     def n_spec(self) -> int:
@@ -101,6 +105,7 @@ class IncrementalReplay:
         old = self.data
         new_batch = TrialBatch.from_trials([trial], old.batch.n_actions, old.batch.n_observations, old.batch.sources)
         j = self.index.get(policy_id)
+        is_new = j is None
         if j is None:
             j = len(self.policies)
             self.policies.append(policy)
@@ -120,6 +125,12 @@ class IncrementalReplay:
         self.counts[j] += 1
         used = np.flatnonzero(self.counts > 0)
         row = behaviour_log_likelihoods(new_batch, [self.policies[k] for k in used])
+        if isinstance(self._stored, StoredWeights):
+            full = row[0].copy() if len(used) == len(self.policies) else None
+            if full is None and all(q is not None for q in self.policies):
+                full = behaviour_log_likelihoods(new_batch, self.policies)[0]
+            if full is None or not self._stored.add(col if is_new else None, full):
+                self._stored = False
         if self.reuse_columns:
             self._column = (policy_id, np.append(col, row[0, int(np.flatnonzero(used == j)[0])]))
         row += np.log(self.counts[used])[None, :]
@@ -134,9 +145,23 @@ class IncrementalReplay:
         )
         density = np.where(prop, log_sum, log_sum - np.log(self.n_spec))
         data._log_density = density
+        self._attach_stored(data)
         self._grow_prefix_density(old, data, new_batch, policy, used)
         self.data = data
         return data
+
+    def _attach_stored(self, data: ReplayData) -> None:
+        """Give ``data`` the :class:`StoredWeights` of its trials and policies: built once
+        the store is large enough (:data:`STORED_WEIGHTS_MIN` pairs, every policy spec'd),
+        then grown by :meth:`add`."""
+        if self._stored is None and data.n_trials * len(self.policies) >= STORED_WEIGHTS_MIN:
+            if all(q is not None for q in self.policies):
+                self._stored = StoredWeights(behaviour_log_likelihoods(data.batch, self.policies))
+            else:
+                self._stored = False
+        if isinstance(self._stored, StoredWeights) and (self._stored.n, self._stored.p) == (data.n_trials,
+                                                                                          len(data.policies)):
+            data._stored_weights = self._stored
 
     def _grow_prefix_density(self, old: ReplayData, data: ReplayData, new_batch: TrialBatch, policy: Policy,
                              used: np.ndarray) -> None:

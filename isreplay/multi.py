@@ -181,7 +181,7 @@ class VectorObjective:
         """:meth:`values` without gradients for many parameter vectors at once: one
         ``[n, P]`` block of log-likelihoods (:func:`_many_values`) instead of P passes.
         ``None`` where θ is not a valid policy or an estimate is not finite."""
-        pols = [self._policy(t) for t in thetas]
+        pols = self.template.with_params_many(thetas)
         if any(p is not None and self._split(p) for p in pols):
             return [self.values(t, need_grad=False) for t in thetas]
         valid = [j for j, p in enumerate(pols) if p is not None]
@@ -261,17 +261,27 @@ class MultiResult:
 def candidate_starts(data: ReplayData, template: Policy) -> list[Policy]:
     """Previously sampled policies of ``template``'s class: stored behaviour policies and
     the components of stored mixtures (a mixture's trial ran one of its components)."""
-    out = [data.policies[j] for j in sampled_starts(data, template)]
+    return _candidates(data, template)[0]
+
+
+def _candidates(data: ReplayData, template: Policy) -> tuple[list[Policy], list[int]]:
+    """:func:`candidate_starts`, and the indices into ``data.policies`` of its first ones
+    (the stored behaviour policies; the mixture components follow)."""
+    idx = sampled_starts(data, template)
+    out = [data.policies[j] for j in idx]
+    mixtures = [p for p in data.policies if isinstance(p, MixturePolicy)]
+    if not mixtures:
+        return out, idx
     key = template.constraints().blocks
     seen = {p.params.tobytes() for p in out}
-    for p in data.policies:
-        for comp in getattr(p, "components", ()) if isinstance(p, MixturePolicy) else ():
+    for p in mixtures:
+        for comp in p.components:
             if type(comp) is type(template) and comp.n_params == template.n_params and comp.constraints().blocks == key:
                 b = comp.params.tobytes()
                 if b not in seen:
                     seen.add(b)
                     out.append(comp)
-    return out
+    return out, idx
 
 
 #: Pairs (feasible start, better infeasible start) searched by :func:`boundary_start`, per side.
@@ -312,9 +322,10 @@ def boundary_start(
     xg = [np.asarray(better[g], float) for _ in fs for g in gs]
     lo, hi = np.zeros(len(xf)), np.ones(len(xf))
     at: list[tuple[np.ndarray, float] | None] = [None] * len(xf)
+    xf, xg = np.array(xf).reshape(len(xf), -1), np.array(xg).reshape(len(xg), -1)
     for _ in range(steps):
         mid = 0.5 * (lo + hi)
-        xs = [constraints.project(a + m * (b - a)) for a, b, m in zip(xf, xg, mid)]
+        xs = constraints.project_many(xf + mid[:, None] * (xg - xf))
         for s, (x, vg) in enumerate(zip(xs, obj.values_many(xs))):
             if obj.feasible(vg):
                 lo[s], at[s] = mid[s], (x, float(w @ vg.values))
@@ -461,8 +472,8 @@ def start_values(
     (:func:`candidate_starts`) and, for those with a finite estimate (and Σ w̃² ≤
     ``theta_max``): their indices into that list ``[P]``, estimated returns ``[P, K]``
     and Σ w̃² ``[P]``."""
-    starts = candidate_starts(data, template)
-    values, sum_sqs = _many_values(starts, data, normalized)
+    starts, stored = _candidates(data, template)
+    values, sum_sqs = _many_values(starts, data, normalized, stored)
     ok = np.all(np.isfinite(values), axis=1)
     if theta_max is not None:
         with np.errstate(invalid="ignore"):
@@ -475,18 +486,37 @@ def start_values(
 MANY_CHUNK = 256
 
 
-def _many_values(policies: Sequence[Policy], data: ReplayData, normalized: bool) -> tuple[np.ndarray, np.ndarray]:
+def _many_values(policies: Sequence[Policy], data: ReplayData, normalized: bool,
+                 stored: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`_all_values` of every policy: ``[P, K]`` estimates and ``[P]`` Σ w̃² (NaN
     rows where every weight is zero), from one ``[n, P]`` block of log-likelihoods per
     :data:`MANY_CHUNK` policies (:func:`behaviour_log_likelihoods`: one feature pass
     for many Boltzmann weights, one matrix product for many tables) and its
-    :func:`~isreplay.estimators.column_sums`."""
+    :func:`~isreplay.estimators.column_sums`.
+
+    ``stored``: the first ``len(stored)`` policies are ``data.policies[stored]``; where
+    the learning loop keeps ``data``'s :class:`~isreplay.estimators.StoredWeights`, those
+    are scored from it (two matrix-vector products) instead."""
     n_sources = len(data.batch.sources)
     values, sum_sqs = np.full((len(policies), n_sources), np.nan), np.full(len(policies), np.nan)
     if not policies or data.n_trials == 0:
         return values, sum_sqs
     log_q, returns = data.log_density, data.batch.returns
-    for start in range(0, len(policies), MANY_CHUNK):
+    done = 0
+    sw = data._stored_weights
+    if stored is not None and len(stored) and sw is not None and (sw.n, sw.p) == (data.n_trials, len(data.policies)):
+        got = sw.sums(log_q, returns)
+        if got is not None:
+            idx = np.asarray(stored, dtype=np.int64)
+            s0, s1, s2, log_scale = got[0][idx], got[1][idx], got[2][idx], got[3][idx]
+            live = s0 > 0
+            rows = np.flatnonzero(live)
+            s0 = s0[live]
+            values[rows] = (s1[live] / s0[:, None] if normalized
+                            else np.exp(log_scale[live])[:, None] * s1[live] / data.n_trials)
+            sum_sqs[rows] = s2[live] / s0**2
+            done = len(idx)
+    for start in range(done, len(policies), MANY_CHUNK):
         block = behaviour_log_likelihoods(data.batch, list(policies[start:start + MANY_CHUNK])) - log_q[:, None]
         m, s0, s1, s2, *_ = column_sums(block, returns)
         # degenerate (every weight zero): eq. 2.2 is 0/0 (WeightSums.degenerate)

@@ -84,6 +84,49 @@ def test_incremental_prefix_denominators_equal_a_full_recompute(tmp_path, monkey
         np.testing.assert_allclose(grown, compute_prefix_log_density(data), rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("normalized", [True, False])
+def test_stored_policy_weights_kept_by_the_loop_equal_a_fresh_scoring(tmp_path, monkeypatch, normalized):
+    """Above STORED_WEIGHTS_MIN (trial, policy) pairs the loop keeps every stored trial's
+    likelihood under every stored policy (StoredWeights) and the bounded search scores its
+    starts from it: the same estimates and Σw̃² as scoring each stored policy afresh, for
+    repeated policies, new ones, a policy that cannot produce the earlier trials (zero
+    probabilities: its column starts at −inf) and trials that rescale a column. Where the
+    log-densities spread too widely it scores afresh; past STORED_WEIGHTS_MAX it is dropped."""
+    import isreplay.estimators as E
+    import isreplay.learn as L
+    from isreplay.multi import start_values
+
+    monkeypatch.setattr(L, "STORED_WEIGHTS_MIN", 0)
+    env, store, rng, pols = _three_trial_store(tmp_path, 2)
+    inc = IncrementalReplay(store.load())
+    blind = TabularPolicy(np.array([[0.0, 1.0], [0.0, 1.0]]))  # always right: most earlier trials impossible
+    seq = [pols[0], pols[1], blind, blind, pols[0]] + [TabularPolicy(rng.dirichlet([1, 1], size=2)) for _ in range(4)]
+    template = TabularPolicy.uniform(2, 2)
+    for k, p in enumerate(seq):
+        t = run_trial(env, p, rng, seed=100 + k)
+        data = inc.add(t, p, policy_id_for(p.to_spec()))
+        assert data._stored_weights is inc._stored and (inc._stored.n, inc._stored.p) == (data.n_trials, len(data.policies))
+        fresh = ReplayData(data.batch, data.policies, data.policy_index, policy_ids=data.policy_ids)
+        _, keys, values, ssq = start_values(data, template, normalized)
+        _, keys0, values0, ssq0 = start_values(fresh, template, normalized)
+        np.testing.assert_array_equal(keys, keys0)
+        np.testing.assert_allclose(values, values0, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(ssq, ssq0, rtol=1e-10)
+    sw = data._stored_weights
+    assert sw.sums(data.log_density, data.batch.returns) is not None
+    assert sw.sums(data.log_density + np.linspace(0, E.STORED_WEIGHTS_SPREAD + 1, data.n_trials),
+                   data.batch.returns) is None  # too wide a spread: scored afresh
+    assert sw.sums(data.log_density[:-1], data.batch.returns) is None  # not these trials
+    monkeypatch.setattr(E, "STORED_WEIGHTS_MAX", sw.allocated)  # no room to grow
+    for k in range(40):
+        p = TabularPolicy(rng.dirichlet([1, 1], size=2))
+        data = inc.add(run_trial(env, p, rng, seed=200 + k), p, policy_id_for(p.to_spec()))
+    assert inc._stored is False and data._stored_weights is None  # dropped, and never rebuilt
+    _, _, values, _ = start_values(data, template, normalized)
+    _, _, values0, _ = start_values(ReplayData(data.batch, data.policies, data.policy_index), template, normalized)
+    np.testing.assert_allclose(values, values0, rtol=1e-12)  # the loop's denominators, grown: rounding apart
+
+
 def test_greedy_normalized_reaches_95_percent_of_the_optimum_within_10_trials():
     """Thesis §2.7/fig 2.4: the greedy normalised estimator maximises the return quickly.
     Measured as the best exact return among the policies tried in the first 10 trials."""

@@ -123,6 +123,16 @@ class Constraints:
             m[s:e, j] = 1.0
         return m
 
+    def project_many(self, thetas: np.ndarray) -> np.ndarray:
+        """:meth:`project` of every row of ``thetas`` ``[m, dim]``, all at once (each row
+        exactly as :meth:`project` gives it)."""
+        t = np.asarray(thetas, dtype=float)
+        out = np.clip(t, self.low, self.high)
+        for idx in self._block_groups:
+            rows = t[:, idx]
+            out[:, idx] = project_floored_simplex_rows(rows.reshape(-1, idx.shape[1]), self.floor).reshape(rows.shape)
+        return out
+
     def project(self, theta: np.ndarray) -> np.ndarray:
         """Euclidean projection onto the feasible set (each block: simplex with floor);
         blocks of one size are projected together."""
@@ -234,6 +244,17 @@ class Policy(abc.ABC):
     @abc.abstractmethod
     def with_params(self, theta: np.ndarray) -> "Policy":
         """A policy of the same class and shape with parameters ``theta``."""
+
+    def with_params_many(self, thetas: Sequence[np.ndarray]) -> list["Policy | None"]:
+        """:meth:`with_params` of each θ, ``None`` where θ is not a valid policy (a
+        :class:`PolicyError`); classes may build them together."""
+        out: list[Policy | None] = []
+        for theta in thetas:
+            try:
+                out.append(self.with_params(theta))
+            except PolicyError:
+                out.append(None)
+        return out
 
     @abc.abstractmethod
     def constraints(self, floor: float = DEFAULT_FLOOR) -> Constraints:

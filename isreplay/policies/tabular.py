@@ -91,6 +91,32 @@ class TabularPolicy(Policy):
             raise PolicyError(f"tabular policy needs {self._probs.size} parameters, got {theta.shape}")
         return TabularPolicy(theta.reshape(self._probs.shape))
 
+    def with_params_many(self, thetas) -> list["TabularPolicy | None"]:
+        """:meth:`with_params` of many θ (``None`` for an invalid one), checked together:
+        each table as :func:`check_distribution_array` gives it (its rows divided by
+        their sums)."""
+        t = np.asarray(thetas, dtype=float)
+        if t.ndim != 2 or t.shape[1] != self._probs.size or len(t) == 0:
+            return super().with_params_many(thetas)
+        probs = t.reshape(len(t), *self._probs.shape)
+        sums = probs.sum(axis=-1)
+        with np.errstate(invalid="ignore"):
+            ok = (np.isfinite(probs).all(axis=(1, 2)) & (probs >= 0).all(axis=(1, 2))
+                  & (np.abs(sums - 1) <= 1e-6).all(axis=1))
+            probs = probs / sums[..., None]
+        logs = _safe_log(np.where(ok[:, None, None], probs, 1.0))
+        out: list[TabularPolicy | None] = []
+        for k in range(len(t)):
+            if not ok[k]:
+                out.append(None)
+                continue
+            pol = TabularPolicy.__new__(TabularPolicy)
+            pol._probs, pol._log_probs = probs[k], logs[k]
+            pol._probs.setflags(write=False)
+            pol._log_probs.setflags(write=False)
+            out.append(pol)
+        return out
+
     def constraints(self, floor: float = DEFAULT_FLOOR) -> Constraints:
         return Constraints.simplex(self.n_observations, self.n_actions, floor)
 

@@ -29,3 +29,16 @@ def test_vectorised_projection_equals_per_block_projection():
         assert c.contains(got)
     box = Constraints.box(np.full(3, -1.0), np.full(3, 2.0))
     np.testing.assert_allclose(box.project(np.array([-5.0, 0.5, 9.0])), [-1.0, 0.5, 2.0])
+
+
+def test_projecting_many_rows_gives_each_row_exactly_its_own_projection():
+    """Constraints.project_many (the bounded search's edge bisection projects all its
+    segments at once) equals project row by row, to the last bit, box coordinates too."""
+    rng = np.random.default_rng(1)
+    c = Constraints.concat([Constraints.simplex(5, 3, 1e-3), Constraints.simplex(2, 4, 1e-3),
+                            Constraints.box(np.full(2, -1.0), np.full(2, 2.0))])
+    thetas = rng.normal(0.3, 2.0, (9, c.dim))
+    got = c.project_many(thetas)
+    for row, theta in zip(got, thetas):
+        np.testing.assert_array_equal(row, c.project(theta))
+    assert got.shape == thetas.shape

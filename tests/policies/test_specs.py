@@ -79,3 +79,28 @@ def test_malformed_spec(name):
 def test_valid_specs(spec):
     """The unmodified specs above are valid, so each bad one fails for its stated reason."""
     assert policy_from_spec(spec).to_spec()["class"] == spec["class"]
+
+
+def test_tabular_with_params_many_equals_with_params_and_refuses_what_it_refuses():
+    """TabularPolicy.with_params_many (policies built together for the bounded search)
+    gives each θ's with_params table to the last bit, and None where with_params raises:
+    a negative entry, a row not summing to 1, a NaN."""
+    import numpy as np
+
+    from isreplay.errors import PolicyError
+    from isreplay.policies import TabularPolicy
+
+    rng = np.random.default_rng(2)
+    template = TabularPolicy.uniform(4, 3)
+    good = [TabularPolicy(rng.dirichlet([1, 1, 1], size=4)).params * (1 + 1e-8) for _ in range(5)]
+    bad = [np.r_[-0.1, 1.1, 0.0, good[0][3:]], np.r_[0.5, 0.6, 0.0, good[0][3:]], np.r_[np.nan, good[0][1:]]]
+    got = template.with_params_many(good + bad)
+    for theta, pol in zip(good, got):
+        want = template.with_params(theta)
+        np.testing.assert_array_equal(pol.probs, want.probs)
+        np.testing.assert_array_equal(pol.log_probs, want.log_probs)
+        assert not pol.probs.flags.writeable
+    for theta, pol in zip(bad, got[len(good):]):
+        assert pol is None
+        with pytest.raises(PolicyError):
+            template.with_params(theta)
