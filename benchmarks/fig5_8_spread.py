@@ -21,7 +21,7 @@ true profit is near its constraint (within ``--near``, default 3 profit units, o
 above it where the constraint does not bind). Saved: ``fig5_8_spread.png`` and
 ``.json`` under ``--out``.
 
-    python benchmarks/fig5_8_spread.py             # 7 constraints, up to 3,000 trials each (28-31 min)
+    python benchmarks/fig5_8_spread.py             # 7 constraints, up to 3,000 trials each (11-12 min)
     python benchmarks/fig5_8_spread.py --quick     # constraints -10, 0, 10; 200 trials; 2,000 judging trials
 """
 

@@ -406,10 +406,23 @@ class StoredWeights:
     def __init__(self, log_lik: np.ndarray):
         log_lik = np.asarray(log_lik, float)
         self.n, self.p = log_lik.shape
-        self._a = np.zeros((max(16, self.n + self.n // 2), max(16, self.p + self.p // 2)))
+        if not self.fits(self.n, self.p):
+            raise ValueError(f"{self.n} trials x {self.p} policies is more than StoredWeights keeps")
+        self._a = np.zeros(self._room(self.n, self.p))
         self._a2 = np.zeros_like(self._a)
         self._c = np.full(self._a.shape[1], -np.inf)
         self._set_columns(0, log_lik)
+
+    @staticmethod
+    def _room(n: int, p: int) -> tuple[int, int]:
+        return max(16, n + n // 2), max(16, p + p // 2)
+
+    @classmethod
+    def fits(cls, n: int, p: int) -> bool:
+        """Whether ``n`` trials and ``p`` policies, with room to grow, stay within
+        :data:`STORED_WEIGHTS_MAX` entries."""
+        r, c = cls._room(n, p)
+        return r * c <= STORED_WEIGHTS_MAX
 
     @property
     def allocated(self) -> int:

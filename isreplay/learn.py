@@ -152,10 +152,11 @@ class IncrementalReplay:
 
     def _attach_stored(self, data: ReplayData) -> None:
         """Give ``data`` the :class:`StoredWeights` of its trials and policies: built once
-        the store is large enough (:data:`STORED_WEIGHTS_MIN` pairs, every policy spec'd),
-        then grown by :meth:`add`."""
+        the store is large enough (:data:`STORED_WEIGHTS_MIN` pairs, every policy spec'd,
+        and not past :data:`~isreplay.estimators.STORED_WEIGHTS_MAX`), then grown by
+        :meth:`add`; never again once given up."""
         if self._stored is None and data.n_trials * len(self.policies) >= STORED_WEIGHTS_MIN:
-            if all(q is not None for q in self.policies):
+            if all(q is not None for q in self.policies) and StoredWeights.fits(data.n_trials, len(self.policies)):
                 self._stored = StoredWeights(behaviour_log_likelihoods(data.batch, self.policies))
             else:
                 self._stored = False

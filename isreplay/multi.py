@@ -318,11 +318,10 @@ def boundary_start(
     gs = sorted(range(len(better)), key=lambda k: -float(w @ better_values[k]))[:pairs]
     best_x, best_v = feasible[fs[0]], float(w @ feasible_values[fs[0]])
     # every segment bisected at once: one batch of policies (:meth:`VectorObjective.values_many`) per step
-    xf = [np.asarray(feasible[f], float) for f in fs for _ in gs]
-    xg = [np.asarray(better[g], float) for _ in fs for g in gs]
+    xf = np.array([np.asarray(feasible[f], float) for f in fs for _ in gs])
+    xg = np.array([np.asarray(better[g], float) for _ in fs for g in gs])
     lo, hi = np.zeros(len(xf)), np.ones(len(xf))
     at: list[tuple[np.ndarray, float] | None] = [None] * len(xf)
-    xf, xg = np.array(xf).reshape(len(xf), -1), np.array(xg).reshape(len(xg), -1)
     for _ in range(steps):
         mid = 0.5 * (lo + hi)
         xs = constraints.project_many(xf + mid[:, None] * (xg - xf))

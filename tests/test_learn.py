@@ -127,6 +127,22 @@ def test_stored_policy_weights_kept_by_the_loop_equal_a_fresh_scoring(tmp_path, 
     np.testing.assert_allclose(values, values0, rtol=1e-12)  # the loop's denominators, grown: rounding apart
 
 
+def test_stored_policy_weights_are_not_built_past_their_memory_cap(tmp_path, monkeypatch):
+    """A store already past STORED_WEIGHTS_MAX when the loop would keep its weights (a
+    resumed run on a large store) is scored afresh: nothing of that size is allocated."""
+    import isreplay.estimators as E
+    import isreplay.learn as L
+
+    monkeypatch.setattr(L, "STORED_WEIGHTS_MIN", 0)
+    monkeypatch.setattr(E, "STORED_WEIGHTS_MAX", 100)  # 4 trials x 3 policies need 16 x 16 with room
+    env, store, rng, pols = _three_trial_store(tmp_path, 3)
+    inc = IncrementalReplay(store.load())
+    data = inc.add(run_trial(env, pols[0], rng, seed=1), pols[0], policy_id_for(pols[0].to_spec()))
+    assert inc._stored is False and data._stored_weights is None
+    with pytest.raises(ValueError, match="more than StoredWeights keeps"):
+        E.StoredWeights(np.zeros((4, 3)))
+
+
 def test_greedy_normalized_reaches_95_percent_of_the_optimum_within_10_trials():
     """Thesis §2.7/fig 2.4: the greedy normalised estimator maximises the return quickly.
     Measured as the best exact return among the policies tried in the first 10 trials."""
