@@ -13,7 +13,8 @@ This script runs fig 5.8's learning, as ``isreplay learn`` does it,
 
 twice side by side in one process, with the kept weights and with them switched off
 (``STORED_WEIGHTS_MIN`` = ∞), and prints both wall times, their ratio, and whether the
-two runs wrote the same policy (they should: the kept weights change only the rounding).
+two runs wrote the same policy (they should: the kept weights change only the rounding);
+the record goes to ``--out``/bounded_learn_speed.json.
 
     python benchmarks/bounded_learn_speed.py            # up to 3,000 trials, as fig5_8_spread.py (about 7 minutes)
     python benchmarks/bounded_learn_speed.py --quick    # 300 trials, weights kept from 2^14 pairs (about 15 s)
@@ -30,7 +31,7 @@ import warnings
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import _harness  # noqa: E402,F401  (one BLAS thread, before numpy loads)
+import _harness as H  # noqa: E402  (one BLAS thread, before numpy loads)
 import fig5_common as C  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -62,6 +63,7 @@ def main(argv=None) -> int:
     p.add_argument("--min-pairs", type=int, default=None,
                    help=f"keep the weights from this many (trial, policy) pairs (default {L.STORED_WEIGHTS_MIN:,})")
     p.add_argument("--quick", action="store_true", help="300 trials, --min-pairs 16384")
+    p.add_argument("--out", type=Path, default=H.DEFAULT_OUT)
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     if args.quick:
@@ -73,6 +75,7 @@ def main(argv=None) -> int:
     record = {"trials": args.trials, "seed": args.seed, "min_pairs": args.min_pairs or L.STORED_WEIGHTS_MIN,
               "kept": kept, "fresh": fresh,
               "ratio": fresh["seconds"] / kept["seconds"], "same_policy": same}
+    H.write_json(record, args.out / "bounded_learn_speed.json")
     if args.json:
         print(json.dumps(record, indent=1))
     else:
