@@ -73,7 +73,7 @@ class IncrementalReplay:
     multiplicity); log p̄(hⁱ) = Lᵢ − log n.
     """
 
-    def __init__(self, data: ReplayData, reuse_columns: bool = False):
+    def __init__(self, data: ReplayData, reuse_columns: bool = False, keep_stored_weights: bool = True):
         self.data = data
         #: keep the last policy's column of log-likelihoods for its next trial (``learn
         #: --batch``). Off by default: the kept column differs from a fresh one in the last
@@ -93,8 +93,10 @@ class IncrementalReplay:
         #: (policy id, log A(hⁱ, π) of every stored trial) for the last trial's policy
         self._column: tuple[str, np.ndarray] | None = None
         #: every stored trial under every stored policy (:class:`StoredWeights`), once the
-        #: store holds STORED_WEIGHTS_MIN (trial, policy) pairs; ``False``: given up
-        self._stored: StoredWeights | None | bool = None
+        #: store holds STORED_WEIGHTS_MIN (trial, policy) pairs; ``False``: given up, or not
+        #: wanted (``keep_stored_weights=False``: the loop's greedy one-source search scores
+        #: its stored policies by :class:`SampledEstimates` instead)
+        self._stored: StoredWeights | None | bool = None if keep_stored_weights else False
 
     @property
     def n_spec(self) -> int:
@@ -644,7 +646,7 @@ def learn(
         raise PolicyError(f"unknown trust geometry {trust_geometry!r} ({' or '.join(TRUST_GEOMETRIES)})")
     with learner_lock(store):
         data = store.load()
-        inc = IncrementalReplay(data, reuse_columns=batch > 1)
+        inc = IncrementalReplay(data, reuse_columns=batch > 1, keep_stored_weights=choose is not None)
         want_per_decision = bool(per_decision and normalized)
         sampled = SampledEstimates(source, normalized, per_decision=False)
 
