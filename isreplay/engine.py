@@ -272,7 +272,7 @@ def part_many_weight_sums(data: ReplayData, policies: Sequence[Policy]) -> list[
     step = max(1, DEFAULT_BLOCK_ELEMENTS // max(1, data.n_trials))
     for s in range(0, len(policies), step):
         ll = behaviour_log_likelihoods(data.batch, list(policies[s:s + step])) - log_q[:, None]
-        out += [WeightSums.from_log_weights(ll[:, c], returns) for c in range(ll.shape[1])]
+        out += WeightSums.from_log_weight_columns(ll, returns)
     return out
 
 
@@ -284,9 +284,8 @@ def part_surface_sums(data: ReplayData, template: Policy, policies: Sequence[Pol
     log_q, returns = data.log_density, data.batch.returns
     out: list[WeightSums] = [None] * len(policies)  # type: ignore[list-item]
     for js, ll in _grid_log_likelihoods(template, list(policies), list(range(len(policies))), data.batch):
-        lw = ll - log_q[:, None]
-        for col, j in enumerate(js):
-            out[j] = WeightSums.from_log_weights(lw[:, col], returns)
+        for j, sums in zip(js, WeightSums.from_log_weight_columns(ll - log_q[:, None], returns)):
+            out[j] = sums
     return out
 
 

@@ -81,10 +81,11 @@ def logsumexp_rows(a: np.ndarray) -> np.ndarray:
         return np.log(a.sum(axis=1)) + safe
 
 
-def column_sums(log_w: np.ndarray, returns: np.ndarray):
+def column_sums(log_w: np.ndarray, returns: np.ndarray, second_order: bool = True):
     """The sums of :class:`WeightSums` for every column of ``log_w`` ``[n, P]`` at once:
     ``m`` [P] (the column maxima), ``s0``, ``s2`` [P] and ``s1``, ``s2r``, ``s2rr``,
-    ``s1abs`` [P, K]. A column of ``-inf`` gives m = −inf and zero sums (as
+    ``s1abs`` [P, K] (``second_order=False``: only ``m, s0, s1, s2``, what the estimates
+    and Σ w̃² need). A column of ``-inf`` gives m = −inf and zero sums (as
     :meth:`WeightSums.from_log_weights`); NaN log-weights give NaN sums.
 
     The columns are laid out as rows (``[P, n]``, contiguous) so that each sum over
@@ -93,12 +94,15 @@ def column_sums(log_w: np.ndarray, returns: np.ndarray):
     n_pol, n_sources = lw.shape[0], returns.shape[1]
     if lw.shape[1] == 0:
         z = np.zeros((n_pol, n_sources))
-        return np.full(n_pol, -np.inf), np.zeros(n_pol), z, np.zeros(n_pol), z, z, z
+        out = (np.full(n_pol, -np.inf), np.zeros(n_pol), z, np.zeros(n_pol), z, z, z)
+        return out if second_order else out[:4]
     m = lw.max(axis=1)
     dead = m == -np.inf
     e = np.exp(lw - np.where(dead, 0.0, m)[:, None])
     e2 = e * e
     r = np.asarray(returns, float)
+    if not second_order:
+        return m, e.sum(axis=1), e @ r, e2.sum(axis=1)
     return m, e.sum(axis=1), e @ r, e2.sum(axis=1), e2 @ r, e2 @ (r**2), e @ np.abs(r)
 
 

@@ -108,7 +108,7 @@ class IncrementalReplay:
         new_batch = TrialBatch.from_trials([trial], old.batch.n_actions, old.batch.n_observations, old.batch.sources)
         j = self.index.get(policy_id)
         is_new = j is None
-        if j is None:
+        if is_new:
             j = len(self.policies)
             self.policies.append(policy)
             self.policy_ids.append(policy_id)

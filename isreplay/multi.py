@@ -294,10 +294,10 @@ def boundary_start(
     obj: "VectorObjective",
     weights: np.ndarray,
     constraints,
-    feasible: Sequence[np.ndarray],
-    feasible_values: Sequence[np.ndarray],
-    better: Sequence[np.ndarray],
-    better_values: Sequence[np.ndarray],
+    feasible: Sequence[Policy],
+    feasible_values: np.ndarray,
+    better: Sequence[Policy],
+    better_values: np.ndarray,
     *,
     pairs: int = BOUNDARY_PAIRS,
     steps: int = BOUNDARY_STEPS,
@@ -310,16 +310,18 @@ def boundary_start(
     policies that score better but break a bound (θ_g) show the way: along each segment
     θ_f + t (θ_g − θ_f) the last feasible t is found by bisection (``steps`` halvings;
     a single crossing is assumed), for the ``pairs`` best feasible and the ``pairs``
-    best infeasible starts by ``weights · R̂``. Returns the point with the highest
-    ``weights · R̂`` among θ_f's and those edge points.
+    best infeasible starts by ``weights · R̂`` (``feasible_values``, ``better_values``:
+    their estimates, ``[F, K]`` and ``[G, K]``). Returns the point with the highest
+    ``weights · R̂`` among θ_f's and those edge points. All segments are bisected at
+    once: one batch of policies per step (:meth:`VectorObjective.values_many`).
     """
     w = np.asarray(weights, float)
-    fs = sorted(range(len(feasible)), key=lambda k: -float(w @ feasible_values[k]))[:pairs]
-    gs = sorted(range(len(better)), key=lambda k: -float(w @ better_values[k]))[:pairs]
-    best_x, best_v = feasible[fs[0]], float(w @ feasible_values[fs[0]])
-    # every segment bisected at once: one batch of policies (:meth:`VectorObjective.values_many`) per step
-    xf = np.array([np.asarray(feasible[f], float) for f in fs for _ in gs])
-    xg = np.array([np.asarray(better[g], float) for _ in fs for g in gs])
+    f_scores, g_scores = np.asarray(feasible_values, float) @ w, np.asarray(better_values, float) @ w
+    fs = np.argsort(-f_scores, kind="stable")[:pairs]
+    gs = np.argsort(-g_scores, kind="stable")[:pairs]
+    best_x, best_v = feasible[fs[0]].params, float(f_scores[fs[0]])
+    xf = np.array([feasible[f].params for f in fs for _ in gs])
+    xg = np.array([better[g].params for _ in fs for g in gs])
     lo, hi = np.zeros(len(xf)), np.ones(len(xf))
     at: list[tuple[np.ndarray, float] | None] = [None] * len(xf)
     for _ in range(steps):
@@ -392,11 +394,8 @@ def bounded_maximize(
         others[feasible_starts] = False
         better = np.flatnonzero(others & (scores > scores[j]))
         if len(better):
-            # the BOUNDARY_PAIRS best of each side, in the order boundary_start takes them
-            fs = feasible_starts[np.argsort(-scores[feasible_starts], kind="stable")[:BOUNDARY_PAIRS]]
-            gs = better[np.argsort(-scores[better], kind="stable")[:BOUNDARY_PAIRS]]
-            x0 = boundary_start(obj, target_w, constraints, [starts[keys[k]].params for k in fs], values[fs],
-                                [starts[keys[k]].params for k in gs], values[gs])
+            x0 = boundary_start(obj, target_w, constraints, [starts[keys[k]] for k in feasible_starts],
+                                values[feasible_starts], [starts[keys[k]] for k in better], values[better])
     else:
         x0 = template.params
     with warnings.catch_warnings(record=True) as caught:
@@ -419,14 +418,8 @@ def bounded_maximize(
 def _meets(values: np.ndarray, bounds: Sequence[Bound], sources: Sequence[str], sum_sq: float = 0.0,
            slack: np.ndarray | None = None) -> bool:
     """Every bound met by ``values``, or, with ``slack``, by the pessimistic values
-    R̂ₖ − sign·slackₖ·√Σw̃² (:func:`constraint_slack`)."""
-    if slack is None:
-        return all(b.margin(values[_index(sources, b.source)]) >= 0 for b in bounds)
-    if not np.isfinite(sum_sq):
-        return not bounds
-    root = math.sqrt(max(float(sum_sq), 0.0))
-    return all(b.margin(values[k] - b.sign * slack[k] * root) >= 0
-               for b, k in ((b, _index(sources, b.source)) for b in bounds))
+    R̂ₖ − sign·slackₖ·√Σw̃² (:func:`constraint_slack`; never where Σw̃² is undefined)."""
+    return bool(_meets_many(np.asarray(values, float)[None, :], np.array([sum_sq], float), bounds, sources, slack)[0])
 
 
 def _meets_many(values: np.ndarray, sum_sqs: np.ndarray, bounds: Sequence[Bound], sources: Sequence[str],
@@ -501,29 +494,29 @@ def _many_values(policies: Sequence[Policy], data: ReplayData, normalized: bool,
     if not policies or data.n_trials == 0:
         return values, sum_sqs
     log_q, returns = data.log_density, data.batch.returns
+
+    def put(at: int, log_scale: np.ndarray, s0: np.ndarray, s1: np.ndarray, s2: np.ndarray) -> None:
+        """Rows ``at:`` from weight sums scaled by e^{−log_scale}; degenerate where every
+        weight is zero (eq. 2.2 is 0/0, :attr:`WeightSums.degenerate`): left NaN."""
+        live = (log_scale != -np.inf) & (s0 != 0.0)
+        rows, s0 = at + np.flatnonzero(live), s0[live]
+        values[rows] = (s1[live] / s0[:, None] if normalized
+                        else np.exp(log_scale[live])[:, None] * s1[live] / data.n_trials)
+        sum_sqs[rows] = s2[live] / s0**2
+
     done = 0
     sw = data._stored_weights
     if stored is not None and len(stored) and sw is not None and (sw.n, sw.p) == (data.n_trials, len(data.policies)):
         got = sw.sums(log_q, returns)
         if got is not None:
             idx = np.asarray(stored, dtype=np.int64)
-            s0, s1, s2, log_scale = got[0][idx], got[1][idx], got[2][idx], got[3][idx]
-            live = s0 > 0
-            rows = np.flatnonzero(live)
-            s0 = s0[live]
-            values[rows] = (s1[live] / s0[:, None] if normalized
-                            else np.exp(log_scale[live])[:, None] * s1[live] / data.n_trials)
-            sum_sqs[rows] = s2[live] / s0**2
+            s0, s1, s2, log_scale = (a[idx] for a in got)
+            put(0, log_scale, s0, s1, s2)
             done = len(idx)
     for start in range(done, len(policies), MANY_CHUNK):
         block = behaviour_log_likelihoods(data.batch, list(policies[start:start + MANY_CHUNK])) - log_q[:, None]
-        m, s0, s1, s2, *_ = column_sums(block, returns)
-        # degenerate (every weight zero): eq. 2.2 is 0/0 (WeightSums.degenerate)
-        live = (m != -np.inf) & (s0 != 0.0)
-        rows = start + np.flatnonzero(live)
-        s0, m = s0[live], m[live]
-        values[rows] = s1[live] / s0[:, None] if normalized else np.exp(m)[:, None] * s1[live] / data.n_trials
-        sum_sqs[rows] = s2[live] / s0**2
+        m, s0, s1, s2 = column_sums(block, returns, second_order=False)
+        put(start, m, s0, s1, s2)
     return values, sum_sqs
 
 

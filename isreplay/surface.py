@@ -455,9 +455,7 @@ def estimate_surface(
         log_q = data.log_density
         returns = data.batch.returns
         for js, ll in _grid_log_likelihoods(template, [policies[j] for j in live], live, data.batch):
-            lw = ll - log_q[:, None]
-            for col, j in enumerate(js):
-                sums = WeightSums.from_log_weights(lw[:, col], returns)
+            for j, sums in zip(js, WeightSums.from_log_weight_columns(ll - log_q[:, None], returns)):
                 vals[j], errs[j], ssq[j], ess[j] = _summaries(sums, normalized, k)
                 if ci is not None:
                     point_sums[j] = sums

@@ -124,8 +124,8 @@ class Constraints:
         return m
 
     def project_many(self, thetas: np.ndarray) -> np.ndarray:
-        """:meth:`project` of every row of ``thetas`` ``[m, dim]``, all at once (each row
-        exactly as :meth:`project` gives it)."""
+        """:meth:`project` of every row of ``thetas`` ``[m, dim]``, all at once (the
+        projection works row by row, so each row is exactly its own projection)."""
         t = np.asarray(thetas, dtype=float)
         out = np.clip(t, self.low, self.high)
         for idx in self._block_groups:
@@ -136,11 +136,7 @@ class Constraints:
     def project(self, theta: np.ndarray) -> np.ndarray:
         """Euclidean projection onto the feasible set (each block: simplex with floor);
         blocks of one size are projected together."""
-        theta = np.asarray(theta, dtype=float)
-        out = np.clip(theta, self.low, self.high)
-        for idx in self._block_groups:
-            out[idx] = project_floored_simplex_rows(theta[idx], self.floor)
-        return out
+        return self.project_many(np.asarray(theta, dtype=float)[None, :])[0]
 
 
 def project_floored_simplex_rows(v: np.ndarray, floor: float) -> np.ndarray:

@@ -100,7 +100,7 @@ class TabularPolicy(Policy):
             return super().with_params_many(thetas)
         probs = t.reshape(len(t), *self._probs.shape)
         sums = probs.sum(axis=-1)
-        with np.errstate(invalid="ignore"):
+        with np.errstate(invalid="ignore", divide="ignore"):
             ok = (np.isfinite(probs).all(axis=(1, 2)) & (probs >= 0).all(axis=(1, 2))
                   & (np.abs(sums - 1) <= 1e-6).all(axis=1))
             probs = probs / sums[..., None]
