@@ -68,6 +68,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.quick:
         args.trials, args.min_pairs = 300, 1 << 14
+    if args.trials < 1 or (args.min_pairs is not None and args.min_pairs < 1):
+        p.error("--trials and --min-pairs must be positive")
     warnings.simplefilter("ignore")
     kept = run(args.trials, args.seed, True, args.min_pairs)
     fresh = run(args.trials, args.seed, False)
