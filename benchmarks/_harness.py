@@ -368,13 +368,24 @@ def plot_curves(curves: dict[str, np.ndarray], path: str | Path, title: str, yla
     return path
 
 
+def positive_int(text: str) -> int:
+    """An argparse type: a whole number ≥ 1 (else a usage error naming the value)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
+    return n
+
+
 def base_parser(description: str, runs: int, trials: int) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=description, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--runs", type=int, default=runs, help=f"independent runs (seeds 0..runs-1; default {runs})")
-    p.add_argument("--trials", type=int, default=trials, help=f"trials per run (default {trials})")
+    p.add_argument("--runs", type=positive_int, default=runs, help=f"independent runs (seeds 0..runs-1; default {runs})")
+    p.add_argument("--trials", type=positive_int, default=trials, help=f"trials per run (default {trials})")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="folder for the PNG and JSON (default benchmarks/out/)")
     p.add_argument("--json", action="store_true", help="print the figures as JSON instead of tables")
-    p.add_argument("--workers", type=int, default=MAX_WORKERS, help=f"processes (at most {MAX_WORKERS})")
+    p.add_argument("--workers", type=positive_int, default=MAX_WORKERS, help=f"processes (at most {MAX_WORKERS})")
     return p
 
 

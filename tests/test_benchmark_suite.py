@@ -60,3 +60,17 @@ def test_basins_geometry_steps_row_by_row_or_for_the_whole_table():
         else:
             assert np.linalg.norm(d) == pytest.approx(0.1, rel=1e-9) and norms.max() < 0.1
         assert r["end_profit"] > r["start_profit"]
+
+
+@pytest.mark.parametrize("argv, message", [(["--trials", "0"], "--trials: must be at least 1, got 0"),
+                                           (["--runs", "-2"], "--runs: must be at least 1, got -2"),
+                                           (["--workers", "two"], "--workers: expected a whole number, got 'two'")])
+def test_harness_counts_must_be_positive_whole_numbers(argv, message, capsys):
+    """A benchmark built on the harness's parser refuses a count below 1 as a usage error
+    (exit 2, one line naming it), not a traceback from the first run."""
+    import _harness as H
+
+    with pytest.raises(SystemExit) as exc:
+        H.base_parser("test", runs=5, trials=100).parse_args(argv)
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
