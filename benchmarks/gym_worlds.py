@@ -131,11 +131,11 @@ def controller_value(model, action: np.ndarray, memory: np.ndarray, initial: np.
     return float(occ @ step)
 
 
-def best_controller(model, n_memory: int, restarts: int, seed: int = 0) -> dict:
+def best_controller(model, n_memory: int, restarts: int, seed: int = 0, scale: float = 3.0) -> dict:
     """The best ``n_memory``-state controller found by ``restarts`` L-BFGS runs (scipy) of
-    its exact return over softmax parameters from N(0, 3²) starts. Checked with
+    its exact return over softmax parameters from N(0, ``scale``²) starts. Checked with
     :func:`isreplay.exact.exact_returns`; returns the value, how many restarts came
-    within 10⁻³ of it, and the controller."""
+    within 10⁻³ of it, the controller, and every restart's final value (``values``)."""
     from scipy.optimize import minimize
 
     from isreplay.exact import exact_returns
@@ -151,14 +151,15 @@ def best_controller(model, n_memory: int, restarts: int, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     values, best = [], None
     for _ in range(restarts):
-        res = minimize(lambda z: -controller_value(model, *split(z)), rng.normal(0, 3, sum(sizes)), method="L-BFGS-B")
+        res = minimize(lambda z: -controller_value(model, *split(z)), rng.normal(0, scale, sum(sizes)),
+                       method="L-BFGS-B")
         values.append(-res.fun)
         if best is None or -res.fun > -best.fun:
             best = res
     policy = FSCPolicy(*split(best.x))
     value = float(exact_returns(model, policy)[0])
     return {"value": value, "restarts": restarts, "hits": int(np.sum(np.array(values) >= value - 1e-3)),
-            "policy": policy.to_spec()}
+            "policy": policy.to_spec(), "values": [float(v) for v in values]}
 
 
 # --------------------------------------------------------------------------- CartPole, vectorised

@@ -56,6 +56,28 @@ def test_tiger_references():
     assert 0.74 <= G.finite_horizon_optimum(fl) <= 0.83
 
 
+def test_tiger_diagnosis_helpers():
+    """`tiger_options.py --diagnose`: every restart's value is kept (the best among them is
+    the reported one), and zeroing the floored entries turns the floored always-listen
+    controller into always listening, exactly −10 (the floor alone costs 0.88)."""
+    import tiger_options as T
+
+    from isreplay.exact import exact_returns
+    from isreplay.policies import DEFAULT_FLOOR, FSCPolicy
+
+    model = finite_model(make_env("isreplay/Tiger-v0"))
+    ref = G.best_controller(model, 1, 4, scale=1.0)
+    assert len(ref["values"]) == 4 and max(ref["values"]) == pytest.approx(ref["value"], abs=1e-9)
+    listen = np.full((3, 2, 3), DEFAULT_FLOOR)
+    listen[:, :, 0] = 1 - 2 * DEFAULT_FLOOR
+    floored = FSCPolicy(listen, np.full((3, 2, 2), 0.5), [0.5, 0.5])
+    assert exact_returns(model, floored)[0] == pytest.approx(-10.88, abs=0.01)
+    zeroed = T.zero_floored(floored, DEFAULT_FLOOR)
+    assert exact_returns(model, zeroed)[0] == pytest.approx(-10.0, abs=1e-12)
+    np.testing.assert_array_equal(zeroed.action_probs[..., 1:], 0.0)
+    np.testing.assert_array_equal(zeroed.memory_probs, floored.memory_probs)  # above the floor: unchanged
+
+
 @pytest.mark.parametrize("method", ["isreplay", "reinforce", "q-learning"])
 def test_run_job_judges_each_budget(method):
     r = G.run_job(G.Job("tiger", method, 0, (3, 6)))
