@@ -147,8 +147,8 @@ def simulate_to_store(
     row-major index, the shape in store.json) or ``box`` (the world's coordinates).
 
     ``method``: ``"auto"`` simulates all trials at once where
-    :func:`~isreplay.simulate.vector_rollout` can (isreplay's finite worlds, the robot,
-    FrozenLake/CliffWalking/Taxi with tabular, fsc, boltzmann, factored policies and
+    :func:`~isreplay.simulate.vector_rollout` can (isreplay's finite worlds, the robot, the
+    market worlds, FrozenLake/CliffWalking/Taxi with tabular, fsc, boltzmann, factored policies and
     their mixtures), in files of about 4 million steps, else trial by trial through
     ``env.step`` (``"env"`` forces that; ``"vectorized"`` refuses it). The trials are
     the same for a seed either way, except in the toy-text worlds, whose trials end
@@ -171,7 +171,7 @@ def simulate_to_store(
     rollout = None if method == "env" else vector_rollout(env, pol)
     if rollout is None and method == "vectorized":
         raise PolicyError(f"no vectorised simulator for a {type(pol).__name__} policy in {env_id}: it needs a finite "
-                          "world, the robot or a toy-text world, and a tabular, fsc, boltzmann or factored policy "
+                          "world, the robot, a market world or a toy-text world, and a tabular, fsc, boltzmann or factored policy "
                           "(or a mixture of them)")
     s = Store.create(store, store_info_for_env(env, env_id, env_kwargs, external_memory))
     _check_writable(s)
@@ -962,7 +962,7 @@ def learn_in_env(
                               stall_window=STALL_WINDOW if stall_window is None else stall_window,
                               search_tol=chooser.search_tol)
     if result.best is not None and result.best_estimate is not None:
-        result.best_support = estimate_support(s, result.best, normalized, constraints)
+        result.best_support = estimate_support(s, result.best, normalized, constraints, data=result.data)
     if out is not None and result.best is not None:
         _save_out(result.best, out)
     return result, s.info.sources
@@ -973,7 +973,8 @@ def learn_in_env(
 CONSTRAINT_MARGIN_STDERRS = 2.0
 
 
-def estimate_support(store: Store, policy: Policy, normalized: bool = True, constraints: Sequence = ()) -> dict:
+def estimate_support(store: Store, policy: Policy, normalized: bool = True, constraints: Sequence = (),
+                     data: ReplayData | None = None) -> dict:
     """How far the trials in ``store`` support an estimate of ``policy``'s return: the
     effective sample size of its whole-history importance weights (``ess`` = 1/Σw̃²;
     ``None`` where every weight is zero), the largest weight's share of the total, and the
@@ -985,11 +986,14 @@ def estimate_support(store: Store, policy: Policy, normalized: bool = True, cons
     a note names each that the estimate breaks or meets by fewer than
     :data:`CONSTRAINT_MARGIN_STDERRS` standard errors: a bounded search ends on its
     bound, where the estimate errs as often high as low (fig 4.5: collisions estimated
-    at 1.25 ± 0.16, on a bound of 1.25, were 1.59 in truth)."""
+    at 1.25 ± 0.16, on a bound of 1.25, were 1.59 in truth).
+
+    ``data``: the store's trials as the caller holds them already (``learn``'s final
+    :attr:`~isreplay.learn.LearnResult.data`), instead of reading every file again."""
     from isreplay.estimators import _finite_or_none
     from isreplay.multi import MET_TOL, Bound, constraint_row
 
-    est = MixtureEstimator(normalized).estimate(policy, store.load())
+    est = MixtureEstimator(normalized).estimate(policy, store.load() if data is None else data)
     first = None if est.degenerate else next(iter(est.sources.values()), None)
     out = {"ess": None if first is None else _finite_or_none(first.ess),
            "max_weight_share": None if first is None else _finite_or_none(first.max_weight_share),

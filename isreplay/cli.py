@@ -227,7 +227,7 @@ def simulate(
     grid: GridOpt = GridMode.discrete,
     method: Annotated[SimulateMethod, typer.Option(
         "--method", help="auto (default): all trials at once where the world and policy allow (isreplay's finite "
-                         "worlds, the robot, FrozenLake/CliffWalking/Taxi under a time limit; tabular, fsc, boltzmann, "
+                         "worlds, the robot, the market worlds, FrozenLake/CliffWalking/Taxi under a time limit; tabular, fsc, boltzmann, "
                          "factored policies and mixtures), in files of about 4 million steps, else one by one through "
                          "env.step; env: always one by one; vectorized: all at once or an error. The trials for a seed are the "
                          "same either way, except in the toy-text worlds, whose trials end early: there the "
@@ -714,7 +714,7 @@ def learn(
     trust_radius: Annotated[Optional[float], typer.Option("--trust-radius", min=0.0, help="One-source greedy learning: instead of the search over the whole class, small normalised gradient steps (0.1) from the last policy run, within this radius of it in natural coordinates (each distribution's logits; Boltzmann weights as they are), shrinking as R·sqrt(D/(D + k/B)) after k stored trials (D: --trust-decay, B: --batch); --out is that step on the final store. Off by default.")] = None,
     trust_decay: Annotated[Optional[float], typer.Option("--trust-decay", min=0.0, help="--trust-radius: D of the shrink (default 50; 0: a constant radius).")] = None,
     trust_geometry: Annotated[Optional[TrustGeometry], typer.Option("--trust-geometry", help="--trust-radius: 'whole' (default), one normalised step and one radius for the whole policy; 'row', one for each distribution (a table's row, a controller's distribution) and one for the other parameters, so rows whose gradient is small still move.")] = None,
-    batch: Annotated[int, typer.Option("--batch", min=1, help="One-source greedy learning: trials run of each chosen policy (the search runs before every B-th trial of the store; the stopping rule counts searches).")] = 1,
+    batch: Annotated[int, typer.Option("--batch", min=1, help="One-source greedy learning: trials run of each chosen policy (the search runs before every B-th trial of the store; the stopping rule counts searches). In isreplay's finite worlds, the robot and the market worlds a policy's B trials are simulated at once, the same trials as one by one.")] = 1,
     step_size: Annotated[float, typer.Option("--step-size", min=0.0, help="REINFORCE and SARSA: initial step size α₀.")] = 0.01,
     step_decay: Annotated[float, typer.Option("--step-decay", min=0.0, help="REINFORCE and SARSA: α_t = α₀ / (1 + decay·t).")] = 0.0,
     baseline: Annotated[Optional[float], typer.Option("--baseline", min=0.0, max=1.0, help="REINFORCE: decay of the moving-average return baseline (omit with --no-baseline).")] = 0.9,

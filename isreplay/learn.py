@@ -40,7 +40,7 @@ from isreplay.estimators import (STORED_WEIGHTS_MIN, ReplayData, StoredWeights, 
 from isreplay.policies import DEFAULT_FLOOR, Policy
 from isreplay.search import (SEARCH_FTOL, TRUST_GEOMETRIES, ConvergenceWarning, optimize_policy, per_decision_applies,
                              sampled_value)
-from isreplay.simulate import Interrupted, run_trial
+from isreplay.simulate import Interrupted, run_trial, vector_rollout, world_seed
 from isreplay.store import Store, policy_id_for
 
 try:
@@ -97,6 +97,8 @@ class IncrementalReplay:
         #: wanted (``keep_stored_weights=False``: the loop's greedy one-source search scores
         #: its stored policies by :class:`SampledEstimates` instead)
         self._stored: StoredWeights | None | bool = None if keep_stored_weights else False
+        #: the stored trials' arrays, grown in place as trials are added (built at the first add)
+        self._growing: _GrowingBatch | None = None
 
     @property
     def n_spec(self) -> int:
@@ -138,7 +140,9 @@ class IncrementalReplay:
         row += np.log(self.counts[used])[None, :]
         log_sum = np.append(log_sum, logsumexp_rows(row))
         self.log_sum = log_sum
-        batch = _concat(old.batch, new_batch)
+        if self._growing is None:
+            self._growing = _GrowingBatch(old.batch)
+        batch = self._growing.append(new_batch)
         prop = np.append(old.propensity_trials, False)
         logged = None if old.logged_logp is None else np.append(old.logged_logp, np.nan)
         data = ReplayData(
@@ -372,15 +376,43 @@ def untried_neighbours(data: ReplayData, policy: Policy, floor: float = DEFAULT_
     return [q for m, q in left if m == left[0][0]] if left else []
 
 
-def _concat(a: TrialBatch, b: TrialBatch) -> TrialBatch:
-    offsets = np.concatenate([a.offsets, b.offsets[1:] + a.offsets[-1]])
-    return TrialBatch(
-        np.concatenate([a.observations, b.observations]),
-        np.concatenate([a.actions, b.actions]),
-        np.concatenate([a.rewards, b.rewards]),
-        offsets, a.n_actions, a.n_observations, a.sources,
-        np.concatenate([a.returns, b.returns]),
-    )
+class _Growing:
+    """An array grown along its first axis in a buffer of doubling capacity: each
+    :meth:`append` copies only what it adds (amortised), and returns a view of the first
+    rows. Views handed out earlier stay valid: rows are only ever written past them, and
+    a larger buffer (or a wider dtype, ``numpy.result_type``, as a concatenation would
+    give) is a new array."""
+
+    def __init__(self, a: np.ndarray):
+        self.buf, self.n = np.asarray(a), len(a)
+
+    def append(self, b: np.ndarray) -> np.ndarray:
+        need = self.n + len(b)
+        dtype = np.result_type(self.buf.dtype, b.dtype)
+        if need > len(self.buf) or dtype != self.buf.dtype:
+            grown = np.empty((max(need, 2 * len(self.buf), 16),) + self.buf.shape[1:], dtype=dtype)
+            grown[: self.n] = self.buf[: self.n]
+            self.buf = grown
+        self.buf[self.n : need] = b
+        self.n = need
+        return self.buf[:need]
+
+
+class _GrowingBatch:
+    """A :class:`TrialBatch` grown a trial at a time by :class:`_Growing` arrays: appending
+    a trial costs its own steps, not a copy of every stored step (the learning loop's
+    store after k trials, O(k) steps, was copied at every trial)."""
+
+    def __init__(self, batch: TrialBatch):
+        self.meta = (batch.n_actions, batch.n_observations, batch.sources)
+        self.parts = [_Growing(a) for a in (batch.observations, batch.actions, batch.rewards, batch.offsets,
+                                            batch.returns)]
+
+    def append(self, b: TrialBatch) -> TrialBatch:
+        obs, act, rew, off, ret = self.parts
+        offsets = off.append(b.offsets[1:] + off.buf[off.n - 1])
+        return TrialBatch(obs.append(b.observations), act.append(b.actions), rew.append(b.rewards), offsets,
+                          *self.meta, ret.append(b.returns))
 
 
 # --------------------------------------------------------------------------- sampled estimates
@@ -441,6 +473,9 @@ class LearnResult:
     #: whole-history weights (``ess``, 1/Σw̃²), the largest weight's share and the
     #: estimator's notes (low ESS, support violations); set by ``api.learn_in_env``
     best_support: dict | None = None
+    #: the final store's trials as the loop holds them (its incremental mixture included),
+    #: so what reports on ``best`` need not read the store again
+    data: ReplayData | None = field(default=None, repr=False)
 
     def to_dict(self, sources: tuple[str, ...]) -> dict:
         support = self.best_support or {}
@@ -470,6 +505,30 @@ LOCK_NAME = ".lock"
 
 def _trial_seed(seed: int | None, k: int) -> int | None:
     return None if seed is None else seed * SEED_STRIDE + k
+
+
+def batch_trials(env, policy: Policy, seed: int | None, first: int, count: int) -> list[Trial] | None:
+    """Trials ``first`` … ``first + count − 1`` of a learning run (seed ``seed``), all run
+    by ``policy``, simulated at once where :func:`~isreplay.simulate.vector_rollout` can
+    (isreplay's finite worlds, the robot, the market worlds; not the toy-text worlds,
+    whose vectorised trials end early with other draws), else ``None``. Each is the
+    trial :func:`~isreplay.simulate.run_trial` gives it: its policy draws the
+    uniforms of ``default_rng(s)`` and its world is reset with ``world_seed(s)``, s =
+    :func:`_trial_seed` of its number. ``learn --batch B`` runs each chosen policy for B
+    trials in a row; one step loop over all of them replaces B loops through
+    ``env.step``."""
+    rollout = vector_rollout(env, policy) if count > 1 else None
+    if rollout is None or rollout.kind == "toytext":
+        return None
+    d, rng = rollout.uniforms_per_trial, np.random.default_rng()  # rng draws only when unseeded
+    if seed is None:
+        u_policy, seeds = rng.random((count, d)), None
+    else:
+        trial_seeds = [_trial_seed(seed, k) for k in range(first, first + count)]
+        u_policy = np.stack([np.random.default_rng(s).random(d) for s in trial_seeds])
+        seeds = [world_seed(s) for s in trial_seeds]
+    batch = rollout.trials(count, u_policy, seeds, rng)
+    return [replace(batch.trial(i), seed=None if seeds is None else seeds[i]) for i in range(count)]
 
 
 def _reason(e: OSError) -> str:
@@ -695,6 +754,7 @@ def learn(
         first = data.n_trials
         history: list[float] = []
         chosen: list[np.ndarray] = []
+        pending: list[Trial] = []  # the rest of a batch, simulated at once (batch_trials)
         with _counting_interrupts(store, first, lambda: len(result.iterations)):
             for k in range(data.n_trials, n_trials):
                 rng = np.random.default_rng(_trial_seed(seed, k) if seed is not None else None)
@@ -734,7 +794,9 @@ def learn(
                         softened = soften(policy, explore_floor)
                         if softened is not policy:
                             greedy, policy = policy, softened
-                trial = run_trial(env, policy, rng, seed=_trial_seed(seed, k))
+                if batch > 1 and not reused:  # this policy runs until the next multiple of the batch
+                    pending = batch_trials(env, policy, seed, k, min(n_trials, (k // batch + 1) * batch) - k) or []
+                trial = pending.pop(0) if pending else run_trial(env, policy, rng, seed=_trial_seed(seed, k))
                 tid = _append(store, trial, policy, first, len(result.iterations))
                 pid = policy_id_for(policy.to_spec())
                 inc.add(trial, policy, pid, tid)
@@ -749,6 +811,7 @@ def learn(
                     if until_stable and is_stable(chosen, history, until_stable):
                         result.stopped_stable = True
                         break
+        result.data = inc.data
         if inc.data.n_trials:
             # the policy to report (--out), chosen on the final store, last trial included:
             # one source, the pessimistic choice among the greedy optimum and the stored
@@ -933,6 +996,7 @@ def learn_phased(
             kept = len(total.iterations) if e.total is None else e.total - first
             raise Interrupted(store.path, kept, e.total) from None
         have = total.n_trials = res.n_trials
+        total.data = res.data
         if last:
             total.best, total.best_estimate, total.stopped_stable = res.best, res.best_estimate, res.stopped_stable
             if res.stopped_stable and hasattr(phase.choose, "explore_below"):

@@ -344,6 +344,46 @@ def robot_trials(
     return Rollouts(obs.transpose(1, 0, 2), acts.T, rew.transpose(1, 0, 2), np.full(n, T, dtype=np.int64))
 
 
+def market_trials(
+    world: tuple[np.ndarray, bool, str], horizon: int, sampler: ActionSampler, u_policy: np.ndarray,
+    u_env: np.ndarray,
+) -> Rollouts:
+    """n trials of a market world (``isreplay/Market-v0``, ``isreplay/MarketSpread-v0``),
+    step by step for all at once, as ``reset``/``step`` run them: step t's event
+    (:func:`~isreplay.worlds.market.market_event`) from the trial's uniform t of
+    ``u_env`` ``[n, T]`` (the environment draws one at ``reset`` and one in each step but
+    the last), the observation, the policy's action, then the requote. ``world`` is
+    (event probabilities, spread model, observation). Rewards: profit (cash + inventory ·
+    p*) at the last step, and in the spread model −(the spread in force at each event)."""
+    from isreplay.worlds.market import (START_ASK, START_BID, START_PRICE, basic_requote, draw_events,
+                                        imbalance_observation, market_event, spread_observation, spread_requote)
+
+    probs, spread, observation = world
+    n, T = u_policy.shape[0], horizon
+    p_true = np.full(n, START_PRICE, dtype=np.int64)
+    bid = np.full(n, START_BID if spread else START_PRICE, dtype=np.int64)
+    ask = np.full(n, START_ASK if spread else START_PRICE, dtype=np.int64)
+    cash, inv, imb = (np.zeros(n, dtype=np.int64) for _ in range(3))
+    requote = spread_requote if spread else basic_requote
+    obs, acts = np.empty((T, n), dtype=np.int64), np.empty((T, n), dtype=np.int64)
+    rew = np.zeros((T, n, 2 if spread else 1))
+    state = sampler.start(u_policy[:, : sampler.n_initial])
+    for t in range(T):
+        if spread:
+            rew[t, :, 1] = bid - ask
+        p_true, cash, inv, imb, order = market_event(p_true, bid, ask, cash, inv, imb, draw_events(u_env[:, t], probs))
+        if spread:
+            x = spread_observation(bid, ask)
+        else:
+            x = imbalance_observation(imb) if observation == "imbalance" else order
+        lo = sampler.n_initial + t * sampler.n_step
+        a, state = sampler.act(x, state, u_policy[:, lo : lo + sampler.n_step])
+        obs[t], acts[t] = x, a
+        bid, ask, imb = requote(bid, ask, imb, a)
+    rew[T - 1, :, 0] = cash + inv * p_true
+    return Rollouts(obs.T, acts.T, rew.transpose(1, 0, 2), np.full(n, T, dtype=np.int64))
+
+
 @dataclass(frozen=True)
 class ToyTextTable:
     """Gymnasium's toy-text table ``P[s][a]`` as padded arrays over its entries j:
@@ -429,14 +469,14 @@ class VectorRollout:
     """A world and a policy whose trials can be simulated all at once, exactly as
     :func:`iter_trials` runs them one by one. Made by :func:`vector_rollout`."""
 
-    kind: str  # "finite", "robot" or "toytext"
+    kind: str  # "finite", "robot", "toytext" or "market"
     sampler: ActionSampler
     horizon: int
     env_draws: int  # uniforms per trial from the world's generator (0: none matters)
     n_actions: int
     n_observations: int | None
     sources: tuple[str, ...]
-    world: Any  # the FiniteModel, the robot's count_arrival, or the ToyTextTable
+    world: Any  # the FiniteModel, the robot's count_arrival, the ToyTextTable, or the market's (probs, spread, observation)
 
     @property
     def method(self) -> str:
@@ -450,6 +490,8 @@ class VectorRollout:
             r = finite_rollout(self.world, self.horizon, self.sampler, u_policy, u_env)
         elif self.kind == "robot":
             r = robot_trials(self.horizon, self.world, self.sampler, u_policy, u_env)
+        elif self.kind == "market":
+            r = market_trials(self.world, self.horizon, self.sampler, u_policy, u_env)
         else:
             r = toytext_trials(self.world, self.horizon, self.sampler, u_policy, u_env)
         return r.to_batch(self.n_actions, self.n_observations, self.sources)
@@ -484,7 +526,8 @@ def vector_rollout(env: Any, policy: Policy) -> VectorRollout | None:
     one by one through ``env.step``.
 
     Worlds: a :class:`~isreplay.worlds.FiniteWorldEnv` (every finite world of
-    isreplay), the robot collision world, and Gymnasium's FrozenLake, CliffWalking and
+    isreplay), the robot collision world, the market worlds (with no time limit shorter
+    than their day), and Gymnasium's FrozenLake, CliffWalking and
     Taxi (not fickle) through their table ``P``, each unwrapped or behind the
     wrappers of :data:`~isreplay.worlds.toytext.TRANSPARENT_WRAPPERS` only (a
     ``TimeLimit`` shortens the trials as it does in the environment). Policies: those
@@ -492,6 +535,7 @@ def vector_rollout(env: Any, policy: Policy) -> VectorRollout | None:
     draws, so the trials are those of :func:`iter_trials` for the same seed.
     """
     from isreplay.worlds import reward_sources
+    from isreplay.worlds.market import MarketEnv, MarketSpreadEnv
     from isreplay.worlds.model import FiniteWorldEnv
     from isreplay.worlds.robot import RobotCollisionEnv
 
@@ -514,6 +558,11 @@ def vector_rollout(env: Any, policy: Policy) -> VectorRollout | None:
     if kind is RobotCollisionEnv:
         horizon = base.horizon if limit is None else min(limit, base.horizon)
         return VectorRollout("robot", sampler, horizon, horizon, n_actions, None, sources, bool(base.count_arrival))
+    if kind in (MarketEnv, MarketSpreadEnv) and (limit is None or limit >= base.horizon):
+        # (a shorter limit would end the day before its profit is paid: those run one by one)
+        world = (base._probs, kind is MarketSpreadEnv, base.observation)
+        return VectorRollout("market", sampler, base.horizon, base.horizon, n_actions,
+                             int(base.observation_space.n), sources, world)
     if (
         kind.__name__ in _TOYTEXT_CLASSES and kind.__module__.startswith("gymnasium.envs.toy_text")
         and limit is not None and not getattr(base, "fickle_passenger", False) and len(sources) == 1

@@ -15,6 +15,7 @@ import pytest
 from isreplay.api import store_info_for_env
 from isreplay.estimators import ReplayData
 from isreplay.exact import exact_returns
+from isreplay.data import TrialBatch
 from isreplay.learn import IncrementalReplay, is_stable, learn, reinforce
 from isreplay.policies import TabularPolicy
 from isreplay.simulate import run_trial
@@ -61,6 +62,32 @@ def test_incremental_cache_equals_a_full_recompute(tmp_path, reuse):
         assert inc._column[0] == policy_id_for(pols[2].to_spec())
     else:  # batch 1: every column fresh, so learning is bit-for-bit what it was
         assert inc._column is None
+
+
+def test_the_grown_batch_is_the_concatenation_and_keeps_earlier_views(tmp_path):
+    """IncrementalReplay grows its trials in buffers of doubling capacity: after every add
+    the batch equals all the trials concatenated (values and dtypes: a loaded store's
+    small ints and float32 rewards widen as a concatenation would), and a batch handed
+    out earlier still holds exactly its own trials."""
+    env, store, rng, pols = _three_trial_store(tmp_path, 2)
+    loaded = store.load()
+    trials = [loaded.batch.trial(i) for i in range(loaded.n_trials)]
+    inc = IncrementalReplay(loaded)
+    kept = []
+    for k in range(40):
+        p = pols[k % 3]
+        t = run_trial(env, p, rng, seed=100 + k)
+        batch = inc.add(t, p, policy_id_for(p.to_spec())).batch
+        trials.append(t)
+        want = TrialBatch.from_trials(trials, batch.n_actions, batch.n_observations, batch.sources)
+        for f in ("observations", "actions", "rewards", "offsets", "returns"):
+            got, exp = getattr(batch, f), getattr(want, f)
+            np.testing.assert_array_equal(got, exp)
+            assert got.dtype == np.result_type(getattr(loaded.batch, f).dtype, exp.dtype), f
+        kept.append((batch, want))
+    for batch, want in kept:  # earlier batches are unchanged by the later appends
+        np.testing.assert_array_equal(batch.actions, want.actions)
+        np.testing.assert_array_equal(batch.offsets, want.offsets)
 
 
 def test_incremental_prefix_denominators_equal_a_full_recompute(tmp_path, monkeypatch):

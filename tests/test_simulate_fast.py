@@ -65,6 +65,10 @@ CASES = {
     "leftrightfull-boltzmann": ("isreplay/LeftRightFull-v0", {"horizon": 20}, lambda rng: BoltzmannPolicy.random("leftright_full", rng)),
     "robot-boltzmann": ("isreplay/RobotCollision-v0", {"horizon": 10}, lambda rng: BoltzmannPolicy.random("robot", rng)),
     "leftright-time-limit": (LR, {"max_episode_steps": 7}, lambda rng: TabularPolicy.uniform(2, 2)),
+    "market-tabular": ("isreplay/Market-v0", {"noise": 0.7, "horizon": 12}, lambda rng: TabularPolicy.random(7, 3, rng)),
+    "market-orders-fsc": ("isreplay/Market-v0", {"observation": "orders", "horizon": 12},
+                          lambda rng: FSCPolicy.random(3, 3, 2, rng)),
+    "marketspread-tabular": ("isreplay/MarketSpread-v0", {"horizon": 12}, lambda rng: TabularPolicy.random(5, 3, rng)),
 }
 
 
@@ -79,6 +83,14 @@ def test_vectorised_trials_are_the_one_by_one_trials(case):
     assert rollout is not None
     n = 1_100
     assert_same_trials(iter_trial_batches(rollout, n, seed=11), one_by_one(env, policy, n, 11))
+
+
+def test_a_market_day_cut_short_by_a_time_limit_runs_one_by_one():
+    """A time limit shorter than the day ends each trial before its profit is paid; the
+    vectorised market pays it at the day's end, so it declines such a world."""
+    policy = TabularPolicy.uniform(7, 3)
+    assert vector_rollout(make_env("isreplay/Market-v0", {"horizon": 12, "max_episode_steps": 11}), policy) is None
+    assert vector_rollout(make_env("isreplay/Market-v0", {"horizon": 12, "max_episode_steps": 12}), policy) is not None
 
 
 def test_vectorised_trials_of_a_random_world_with_every_kind_of_draw():

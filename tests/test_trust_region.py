@@ -192,6 +192,45 @@ def test_learn_runs_batches_of_one_policy_each_a_shrinking_step_from_the_last(tm
     assert dz <= r * np.sqrt(TRUST_DECAY / (TRUST_DECAY + 24 / B)) + 1e-9
 
 
+@pytest.mark.parametrize("env_id, kwargs, template, n, batch", [
+    ("isreplay/Market-v0", {"noise": 1.0, "horizon": 20}, TabularPolicy.uniform(7, 3), 37, 10),  # a partial last batch
+    ("isreplay/MarketSpread-v0", {"horizon": 20}, TabularPolicy.uniform(5, 3), 18, 6),
+    ("isreplay/Tiger-v0", {}, None, 20, 4),
+    ("isreplay/RobotCollision-v0", {"horizon": 10}, BoltzmannPolicy.zeros("robot", 20.0), 12, 4),
+])
+def test_batches_simulated_at_once_are_the_trials_run_one_by_one(tmp_path, monkeypatch, env_id, kwargs, template,
+                                                                  n, batch):
+    """``learn --batch B`` simulates each chosen policy's B trials at once where the world
+    allows (:func:`isreplay.learn.batch_trials`); the store, every policy and the result
+    are those of the trials run one by one through ``env.step``, and so is a rerun that
+    continues part way through a batch."""
+    import isreplay.learn as L
+    from isreplay.policies import FSCPolicy
+
+    template = template if template is not None else FSCPolicy.uniform(3, 3, 2)
+    source = 0 if env_id != "isreplay/MarketSpread-v0" else 1
+
+    def run(folder, vectorised: bool):
+        if not vectorised:
+            monkeypatch.setattr(L, "vector_rollout", lambda env, policy: None)
+        env = make_env(env_id, kwargs)
+        store = Store.create(tmp_path / folder, store_info_for_env(env, env_id, kwargs, None))
+        first = learn(env, store, template, n // 2 + 1, source=source, seed=3, batch=batch, trust_radius=0.5)
+        more = learn(env, store, template, n, source=source, seed=3, batch=batch, trust_radius=0.5)
+        monkeypatch.undo()
+        return first.iterations + more.iterations, more.best, store.load().batch
+
+    fast, slow = run("fast", True), run("slow", False)
+    assert L.batch_trials(make_env(env_id, kwargs), template, 3, 0, batch) is not None
+    assert [it.policy_id for it in fast[0]] == [it.policy_id for it in slow[0]]
+    np.testing.assert_array_equal(fast[1].params, slow[1].params)
+    for f in ("observations", "actions", "rewards", "offsets"):
+        np.testing.assert_array_equal(getattr(fast[2], f), getattr(slow[2], f))
+    seeds = [pq.read_table(p, columns=["seed"]).column(0).to_pylist()
+             for p in sorted((tmp_path / "fast" / "trials").glob("*.parquet"))]
+    assert len({s for part in seeds for s in part}) == n  # every trial its own world seed
+
+
 def test_learn_continues_from_the_stored_last_policy(tmp_path):
     """A rerun on the same store starts its first step from the last stored trial's policy."""
     env = make_env(LR)
