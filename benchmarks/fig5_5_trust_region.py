@@ -44,7 +44,7 @@ MUST_SHOW_GAP = 2.0
 
 
 def learn(noise: float, seed: int, n_trials: int, batch: int, radius: float, decay: float,
-          floor: float | None = None, geometry: str = "whole") -> dict:
+          floor: float | None = None, geometry: str = "whole", explore_floor: float | None = None) -> dict:
     from isreplay.api import learn_in_env
     from isreplay.worlds.market_exact import market_exact
 
@@ -53,6 +53,7 @@ def learn(noise: float, seed: int, n_trials: int, batch: int, radius: float, dec
         warnings.simplefilter("ignore")
         result, _ = learn_in_env(C.MARKET, Path(d) / "store", "tabular", n_trials, env_kwargs={"noise": noise},
                                  seed=seed, trust_radius=radius, trust_decay=decay, batch=batch, floor=floor,
+                                 explore_floor=explore_floor,
                                  trust_geometry=geometry)
     final = result.best
     return {"noise": noise, "seed": seed, "trials": result.n_trials, "estimate": result.best_estimate,
@@ -76,6 +77,9 @@ def main(argv=None) -> int:
                         "0: constant")
     p.add_argument("--floor", type=float, default=None,
                    help="learn --floor: the least probability of every table entry (default: the CLI's, 1e-3)")
+    p.add_argument("--explore-floor", type=float, default=None,
+                   help="learn --explore-floor: each table run mixed with the uniform one so that every entry is at "
+                        "least this (the search and --out keep --floor; default off)")
     p.add_argument("--geometry", choices=["whole", "row"], default="whole",
                    help="--trust-geometry: one step for the whole table, or one per row (default %(default)s)")
     p.add_argument("--quick", action="store_true", help="noise 0.2, seed 0, 200 trials")
@@ -90,8 +94,11 @@ def main(argv=None) -> int:
         p.error("--noises and --seeds must be at least 0")
     if a.floor is not None and not 0 < a.floor < 1 / 3:
         p.error("--floor must lie in (0, 1/3): a table row has three entries")
+    if a.explore_floor is not None and not 0 < a.explore_floor < 1 / 3:
+        p.error("--explore-floor must lie in (0, 1/3): a table row has three entries")
     t0 = time.time()
-    jobs = [(n, s, a.trials, a.batch, a.radius, a.decay, a.floor, a.geometry) for n in a.noises for s in a.seeds]
+    jobs = [(n, s, a.trials, a.batch, a.radius, a.decay, a.floor, a.geometry, a.explore_floor)
+            for n in a.noises for s in a.seeds]
     runs = C.run_all(jobs, a.workers, fn=_job)
     C.add_gaps(runs, "exact")
     rows = []
@@ -102,13 +109,14 @@ def main(argv=None) -> int:
     H.print_table(["noise", "seed", "estimate", "exact", "table (imbalance -3..3)", "best threshold", "gap", "s"],
                   rows, title=f"Market-v0 table, learn --trust-radius {a.radius} --batch {a.batch} --trust-decay {a.decay:g} "
                               f"--trust-geometry {a.geometry} --trials {a.trials}"
-                              + ("" if a.floor is None else f" --floor {a.floor:g}"))
+                              + ("" if a.floor is None else f" --floor {a.floor:g}")
+                              + ("" if a.explore_floor is None else f" --explore-floor {a.explore_floor:g}"))
     for n in a.noises:
         got = [r for r in runs if r["noise"] == n]
         print(f"noise {n:g}: within {MUST_SHOW_GAP:g} of the best threshold on "
               f"{sum(r['gap'] <= MUST_SHOW_GAP for r in got)}/{len(got)} seeds")
     path = H.write_json({"runs": runs, "batch": a.batch, "radius": a.radius, "decay": a.decay, "trials": a.trials,
-                         "floor": a.floor, "geometry": a.geometry},
+                         "floor": a.floor, "geometry": a.geometry, "explore_floor": a.explore_floor},
                         Path(a.out) / f"fig5_5_trust_region{'' if a.geometry == 'whole' else '_' + a.geometry}.json")
     print(f"wrote {path}; {time.time() - t0:.0f} s")
     return 0
