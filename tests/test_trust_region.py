@@ -226,9 +226,11 @@ def test_batches_simulated_at_once_are_the_trials_run_one_by_one(tmp_path, monke
     np.testing.assert_array_equal(fast[1].params, slow[1].params)
     for f in ("observations", "actions", "rewards", "offsets"):
         np.testing.assert_array_equal(getattr(fast[2], f), getattr(slow[2], f))
-    seeds = [pq.read_table(p, columns=["seed"]).column(0).to_pylist()
-             for p in sorted((tmp_path / "fast" / "trials").glob("*.parquet"))]
-    assert len({s for part in seeds for s in part}) == n  # every trial its own world seed
+    def seeds(folder):
+        return sorted(s for p in (tmp_path / folder / "trials").glob("*.parquet")
+                      for s in pq.read_table(p, columns=["seed"]).column(0).to_pylist())
+
+    assert seeds("fast") == seeds("slow") and len(set(seeds("fast"))) == n  # each trial its own world seed
 
 
 def test_learn_continues_from_the_stored_last_policy(tmp_path):
