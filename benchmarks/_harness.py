@@ -428,6 +428,23 @@ def environment() -> dict:
     return {"python": platform.python_version(), **versions, "cpu": cpu}
 
 
+def report_side_by_side(record: dict, path: str | Path, as_json: bool, title: str,
+                        timings: Sequence[tuple[str, float]], same: bool, same_what: str) -> int:
+    """The end of a side-by-side speed benchmark: ``record`` written to ``path``
+    (:func:`write_json`), then printed as JSON or as ``title``, the two wall times and
+    their ratio (second / first), and whether the runs agree (``same_what``). Returns the
+    exit status: 1 unless they agree."""
+    write_json(record, path)
+    if as_json:
+        print(json.dumps(to_jsonable(record), indent=1))
+    else:
+        print(title)
+        for label, seconds in timings:
+            print(f"  {label + ':':<34}{seconds:8.1f} s")
+        print(f"  ratio {timings[1][1] / timings[0][1]:.2f}x; {same_what}: {'yes' if same else 'NO'}")
+    return 0 if same else 1
+
+
 def write_json(obj: dict, path: str | Path) -> Path:
     """``obj`` as JSON at ``path``, with the measuring :func:`environment` (unless ``obj``
     has one)."""

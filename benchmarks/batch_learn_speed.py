@@ -22,7 +22,6 @@ goes to ``--out``/batch_learn_speed.json.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
@@ -32,7 +31,6 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _harness as H  # noqa: E402  (one BLAS thread, before numpy loads)
 import fig5_common as C  # noqa: E402
-import numpy as np  # noqa: E402
 
 import isreplay.learn as L  # noqa: E402
 from isreplay.api import learn_in_env  # noqa: E402
@@ -75,17 +73,12 @@ def main(argv=None) -> int:
               "at_once": {k: v for k, v in fast.items() if k != "returns"},
               "one_by_one": {k: v for k, v in slow.items() if k != "returns"},
               "ratio": slow["seconds"] / fast["seconds"], "same_trials_and_policy": same}
-    H.write_json(record, args.out / "batch_learn_speed.json")
-    if args.json:
-        print(json.dumps(record, indent=1))
-    else:
-        print(f"fig 5.5 learning (noise 1.0, --trust-geometry row, --batch {args.batch}, seed {args.seed}), "
-              f"{fast['n_trials']} trials:")
-        print(f"  each batch simulated at once:  {fast['seconds']:8.1f} s")
-        print(f"  one trial at a time:           {slow['seconds']:8.1f} s")
-        print(f"  ratio {record['ratio']:.2f}x; the same trials and policy: {'yes' if same else 'NO'}")
-        print(f"  (mean profit of the trials run {np.mean(fast['returns']):.2f})")
-    return 0 if same else 1
+    return H.report_side_by_side(
+        record, args.out / "batch_learn_speed.json", args.json,
+        f"fig 5.5 learning (noise 1.0, --trust-geometry row, --batch {args.batch}, seed {args.seed}), "
+        f"{fast['n_trials']} trials:",
+        [("each batch simulated at once", fast["seconds"]), ("one trial at a time", slow["seconds"])],
+        same, "the same trials and policy")
 
 
 if __name__ == "__main__":

@@ -23,7 +23,6 @@ the record goes to ``--out``/bounded_learn_speed.json.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
@@ -77,16 +76,12 @@ def main(argv=None) -> int:
     record = {"trials": args.trials, "seed": args.seed, "min_pairs": args.min_pairs or L.STORED_WEIGHTS_MIN,
               "kept": kept, "fresh": fresh,
               "ratio": fresh["seconds"] / kept["seconds"], "same_policy": same}
-    H.write_json(record, args.out / "bounded_learn_speed.json")
-    if args.json:
-        print(json.dumps(record, indent=1))
-    else:
-        print(f"fig 5.8 learning (profit >= 0, seed {args.seed}), {kept['n_trials']} trials, "
-              f"weights kept from {record['min_pairs']:,} (trial, policy) pairs:")
-        print(f"  stored-policy weights kept:     {kept['seconds']:8.1f} s")
-        print(f"  every stored policy rescored:   {fresh['seconds']:8.1f} s")
-        print(f"  ratio {record['ratio']:.2f}x; the same policy written: {'yes' if same else 'NO'}")
-    return 0 if same else 1
+    return H.report_side_by_side(
+        record, args.out / "bounded_learn_speed.json", args.json,
+        f"fig 5.8 learning (profit >= 0, seed {args.seed}), {kept['n_trials']} trials, "
+        f"weights kept from {record['min_pairs']:,} (trial, policy) pairs:",
+        [("stored-policy weights kept", kept["seconds"]), ("every stored policy rescored", fresh["seconds"])],
+        same, "the same policy written")
 
 
 if __name__ == "__main__":
