@@ -345,43 +345,35 @@ def robot_trials(
 
 
 def market_trials(
-    world: tuple[np.ndarray, bool, str], horizon: int, sampler: ActionSampler, u_policy: np.ndarray,
+    world: tuple[float, bool, str], horizon: int, sampler: ActionSampler, u_policy: np.ndarray,
     u_env: np.ndarray,
 ) -> Rollouts:
     """n trials of a market world (``isreplay/Market-v0``, ``isreplay/MarketSpread-v0``),
-    step by step for all at once, as ``reset``/``step`` run them: step t's event
-    (:func:`~isreplay.worlds.market.market_event`) from the trial's uniform t of
-    ``u_env`` ``[n, T]`` (the environment draws one at ``reset`` and one in each step but
-    the last), the observation, the policy's action, then the requote. ``world`` is
-    (event probabilities, spread model, observation). Rewards: profit (cash + inventory ·
-    p*) at the last step, and in the spread model −(the spread in force at each event)."""
-    from isreplay.worlds.market import (START_ASK, START_BID, START_PRICE, basic_requote, draw_events,
-                                        imbalance_observation, market_event, spread_observation, spread_requote)
+    as ``reset``/``step`` run them: :func:`~isreplay.worlds.market.market_rollout` with
+    step t's events from the trials' uniforms t of ``u_env`` ``[n, T]`` (the environment
+    draws one at ``reset`` and one in each step but the last) and the policy's actions
+    from ``u_policy``. ``world`` is (noise, spread model, observation). Rewards: profit
+    (cash + inventory · p*) at the last step, and in the spread model −(the spread in
+    force at each event)."""
+    from isreplay.worlds.market import market_rollout
 
-    probs, spread, observation = world
+    noise, spread, observation = world
     n, T = u_policy.shape[0], horizon
-    p_true = np.full(n, START_PRICE, dtype=np.int64)
-    bid = np.full(n, START_BID if spread else START_PRICE, dtype=np.int64)
-    ask = np.full(n, START_ASK if spread else START_PRICE, dtype=np.int64)
-    cash, inv, imb = (np.zeros(n, dtype=np.int64) for _ in range(3))
-    requote = spread_requote if spread else basic_requote
-    obs, acts = np.empty((T, n), dtype=np.int64), np.empty((T, n), dtype=np.int64)
-    rew = np.zeros((T, n, 2 if spread else 1))
-    state = sampler.start(u_policy[:, : sampler.n_initial])
-    for t in range(T):
-        if spread:
-            rew[t, :, 1] = bid - ask
-        p_true, cash, inv, imb, order = market_event(p_true, bid, ask, cash, inv, imb, draw_events(u_env[:, t], probs))
-        if spread:
-            x = spread_observation(bid, ask)
-        else:
-            x = imbalance_observation(imb) if observation == "imbalance" else order
+    state = [sampler.start(u_policy[:, : sampler.n_initial])]
+
+    def choose(t: int, x: np.ndarray, _rng) -> np.ndarray:
         lo = sampler.n_initial + t * sampler.n_step
-        a, state = sampler.act(x, state, u_policy[:, lo : lo + sampler.n_step])
-        obs[t], acts[t] = x, a
-        bid, ask, imb = requote(bid, ask, imb, a)
-    rew[T - 1, :, 0] = cash + inv * p_true
-    return Rollouts(obs.T, acts.T, rew.transpose(1, 0, 2), np.full(n, T, dtype=np.int64))
+        a, state[0] = sampler.act(x, state[0], u_policy[:, lo : lo + sampler.n_step])
+        return a
+
+    record: dict = {}
+    returns = market_rollout(choose, n, None, noise=noise, horizon=T, spread=spread, observation=observation,
+                             record=record, event_uniforms=u_env)
+    rew = np.zeros((n, T, 2 if spread else 1))
+    rew[:, T - 1, 0] = returns[:, 0]
+    if spread:
+        rew[:, :, 1] = (record["bid"] - record["ask"]).T
+    return Rollouts(record["observation"].T, record["action"].T, rew, np.full(n, T, dtype=np.int64))
 
 
 @dataclass(frozen=True)
@@ -476,7 +468,7 @@ class VectorRollout:
     n_actions: int
     n_observations: int | None
     sources: tuple[str, ...]
-    world: Any  # the FiniteModel, the robot's count_arrival, the ToyTextTable, or the market's (probs, spread, observation)
+    world: Any  # the FiniteModel, the robot's count_arrival, the ToyTextTable, or the market's (noise, spread, observation)
 
     @property
     def method(self) -> str:
@@ -560,7 +552,7 @@ def vector_rollout(env: Any, policy: Policy) -> VectorRollout | None:
         return VectorRollout("robot", sampler, horizon, horizon, n_actions, None, sources, bool(base.count_arrival))
     if kind in (MarketEnv, MarketSpreadEnv) and (limit is None or limit >= base.horizon):
         # (a shorter limit would end the day before its profit is paid: those run one by one)
-        world = (base._probs, kind is MarketSpreadEnv, base.observation)
+        world = (base.noise, kind is MarketSpreadEnv, base.observation)
         return VectorRollout("market", sampler, base.horizon, base.horizon, n_actions,
                              int(base.observation_space.n), sources, world)
     if (

@@ -183,6 +183,7 @@ def market_rollout(
     spread: bool = False,
     observation: str = "imbalance",
     record: dict | None = None,
+    event_uniforms: np.ndarray | None = None,
 ) -> np.ndarray:
     """The returns of n trials simulated together: ``[n, 1]`` (profit) for the basic model,
     ``[n, 2]`` (profit, spread) for the spread model.
@@ -190,8 +191,11 @@ def market_rollout(
     ``choose(t, observations [n], rng)`` returns the ``[n]`` actions of step t. The loop is
     over time steps only; each step is :func:`market_event` then the requote. With a
     dict ``record``, ``record["true_price"]``, ``["bid"]``, ``["ask"]`` get the ``[T, n]``
-    prices in force at each step's event, and ``["net_worth"]`` the ``[T, n]`` true net
-    worth (cash + inventory · p*) after it.
+    prices in force at each step's event, ``["net_worth"]`` the ``[T, n]`` true net
+    worth (cash + inventory · p*) after it, and ``["observation"]``, ``["action"]`` the
+    ``[T, n]`` observations and actions. Step t's events are drawn from
+    ``rng.random(n)``, or from column t of ``event_uniforms`` ``[n, T]`` where given
+    (each trial's own stream, as the environment draws it).
     """
     horizon = check_horizon(horizon)
     observation = _check_observation(observation)
@@ -206,13 +210,14 @@ def market_rollout(
     spread_sum = np.zeros(n)
     requote = spread_requote if spread else basic_requote
     if record is not None:
-        for key in ("true_price", "bid", "ask", "net_worth"):
+        for key in ("true_price", "bid", "ask", "net_worth", "observation", "action"):
             record[key] = np.empty((horizon, n), dtype=np.int64)
     for t in range(horizon):
         if record is not None:
             record["true_price"][t], record["bid"][t], record["ask"][t] = p_true, bid, ask
         spread_sum -= ask - bid
-        p_true, cash, inv, imb, order = market_event(p_true, bid, ask, cash, inv, imb, draw_events(rng.random(n), probs))
+        u = rng.random(n) if event_uniforms is None else event_uniforms[:, t]
+        p_true, cash, inv, imb, order = market_event(p_true, bid, ask, cash, inv, imb, draw_events(u, probs))
         if record is not None:
             record["net_worth"][t] = cash + inv * p_true
         if spread:
@@ -222,6 +227,8 @@ def market_rollout(
         actions = np.asarray(choose(t, obs, rng), dtype=np.int64)
         if actions.shape != (n,) or (n and (actions.min() < 0 or actions.max() > 2)):
             raise WorldError(f"choose() must return {n} actions in 0..2, got shape {list(actions.shape)}")
+        if record is not None:
+            record["observation"][t], record["action"][t] = obs, actions
         bid, ask, imb = requote(bid, ask, imb, actions)
     profit = (cash + inv * p_true).astype(float)
     return np.stack([profit, spread_sum], axis=1) if spread else profit[:, None]
