@@ -518,7 +518,7 @@ def batch_trials(env, policy: Policy, seed: int | None, first: int, count: int) 
     trials in a row; one step loop over all of them replaces B loops through
     ``env.step``."""
     rollout = vector_rollout(env, policy) if count > 1 else None
-    if rollout is None or rollout.kind == "toytext":
+    if rollout is None or not rollout.same_as_env:
         return None
     d, rng = rollout.uniforms_per_trial, np.random.default_rng()  # rng draws only when unseeded
     if seed is None:

@@ -474,6 +474,13 @@ class VectorRollout:
     def method(self) -> str:
         return f"vectorized-{self.kind}"
 
+    @property
+    def same_as_env(self) -> bool:
+        """Whether trial i is exactly what ``env.step`` gives for the same seeds and policy
+        uniforms: every kind but the toy-text worlds, whose trials end early and draw
+        otherwise (the same distribution, other trials)."""
+        return self.kind != "toytext"
+
     def trials(self, n: int, u_policy: np.ndarray, seeds: list[int] | None, rng: np.random.Generator) -> TrialBatch:
         """n trials from the policy's uniforms ``u_policy`` ``[n, n_initial + T·n_step]``;
         trial i's world is seeded with ``seeds[i]`` (or draws from ``rng``)."""

@@ -233,6 +233,17 @@ def test_batches_simulated_at_once_are_the_trials_run_one_by_one(tmp_path, monke
     assert seeds("fast") == seeds("slow") and len(set(seeds("fast"))) == n  # each trial its own world seed
 
 
+def test_toy_text_batches_run_one_by_one():
+    """Gymnasium's toy-text worlds have a vectorised simulator whose trials differ from
+    env.step's, so learn's batches there run through env.step (the same trials as batch 1)."""
+    import isreplay.learn as L
+    from isreplay.simulate import vector_rollout
+
+    env, policy = make_env("FrozenLake-v1"), TabularPolicy.uniform(16, 4)
+    assert vector_rollout(env, policy) is not None and not vector_rollout(env, policy).same_as_env
+    assert L.batch_trials(env, policy, 3, 0, 4) is None
+
+
 def test_learn_continues_from_the_stored_last_policy(tmp_path):
     """A rerun on the same store starts its first step from the last stored trial's policy."""
     env = make_env(LR)
